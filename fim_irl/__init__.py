@@ -1,0 +1,1 @@
+"""fim_irl: batched, differentiable grid MaxEnt IRL (pure torch)."""

@@ -1,0 +1,1 @@
+"""fim_predictor: the FiM network, its data pipeline and command-line tools."""

@@ -1,0 +1,1 @@
+"""Dataset building and loading for the predictor."""
