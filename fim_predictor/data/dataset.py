@@ -1,0 +1,147 @@
+"""A PyTorch ``Dataset`` over built shards, and the collate function that makes a :class:`Batch`."""
+
+from __future__ import annotations
+
+import json
+from collections import OrderedDict
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from fim_env.errors import FiMDataError
+from fim_env.sample import SampleConfig, TargetSample
+from fim_predictor.data.builder import FORMAT_VERSION, config_from_dict
+
+_STRING_FIELDS = ("scenario_id", "track_id", "source")
+
+
+class ShardDataset(Dataset[TargetSample]):
+    """Samples of a folder built by :func:`fim_predictor.data.builder.build_dataset`.
+
+    Shards are opened lazily and the most recently used ``cache_shards`` are kept in memory, so each
+    DataLoader worker reads only the shards its indices fall in.
+
+    Args:
+        root: The build folder (holding ``index.json``).
+        shards: Restrict to these shard positions in the index (e.g. one rank's part under DDP).
+        cache_shards: Shards kept in memory per process.
+
+    Raises:
+        FiMDataError: If the index is missing, unreadable, incomplete or of another format version.
+    """
+
+    def __init__(self, root: str | Path, *, shards: list[int] | None = None, cache_shards: int = 4) -> None:
+        self.root = Path(root)
+        index_path = self.root / "index.json"
+        if not index_path.exists():
+            raise FiMDataError(index_path, "index.json", "a dataset folder made by `python -m fim_predictor.data build`")
+        try:
+            index = json.loads(index_path.read_text())
+        except json.JSONDecodeError as error:
+            raise FiMDataError(index_path, "index.json", "valid JSON", str(error)) from error
+        if index.get("format_version") != FORMAT_VERSION:
+            raise FiMDataError(index_path, "format_version", str(FORMAT_VERSION), str(index.get("format_version")))
+        if not index.get("complete", False):
+            raise FiMDataError(index_path, "complete", "a finished build (rerun the build command to resume it)")
+        self.index = index
+        self.config: SampleConfig = config_from_dict(index["sample_config"])
+        entries = index["shards"]
+        self.shard_names = [entries[k]["name"] for k in (shards if shards is not None else range(len(entries)))]
+        sizes = [entries[k]["samples"] for k in (shards if shards is not None else range(len(entries)))]
+        self._offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
+        self._cache_size = max(1, cache_shards)
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def __getitem__(self, index: int) -> TargetSample:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        index = index % len(self)
+        shard = int(np.searchsorted(self._offsets, index, side="right") - 1)
+        arrays = self._shard(shard)
+        local = index - int(self._offsets[shard])
+        return TargetSample(**{name: arrays[name][local] for name in TargetSample.field_names()})
+
+    def _shard(self, k: int) -> dict[str, np.ndarray]:
+        if k in self._cache:
+            self._cache.move_to_end(k)
+            return self._cache[k]
+        path = self.root / "shards" / f"{self.shard_names[k]}.npz"
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {name: data[name] for name in TargetSample.field_names()}
+        except (OSError, KeyError, ValueError) as error:
+            raise FiMDataError(path, "shard", "a readable shard with every sample field", str(error)) from error
+        self._cache[k] = arrays
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return arrays
+
+
+@dataclass
+class Batch:
+    """A padded batch. ``B`` samples; agents and lane pieces are trimmed to the batch's largest counts.
+
+    Tensor attributes mirror :class:`TargetSample` with a leading ``B`` axis; string fields are lists.
+    """
+
+    scenario_id: list[str]
+    track_id: list[str]
+    source: list[str]
+    origin: torch.Tensor  # [B, 2] float64
+    theta: torch.Tensor  # [B] float64
+    agent_features: torch.Tensor  # [B, Na, Th, 6]
+    agent_mask: torch.Tensor  # [B, Na, Th] bool
+    agent_types: torch.Tensor  # [B, Na] long
+    agent_count: torch.Tensor  # [B] long
+    lane_features: torch.Tensor  # [B, Nm, Ns, 4]
+    lane_types: torch.Tensor  # [B, Nm] long
+    lane_intersection: torch.Tensor  # [B, Nm] bool
+    lane_count: torch.Tensor  # [B] long
+    future: torch.Tensor  # [B, Tf, 2]
+    future_mask: torch.Tensor  # [B, Tf] bool
+    long_future: torch.Tensor  # [B, Tl, 2]
+    long_future_mask: torch.Tensor  # [B, Tl] bool
+    demo_path: torch.Tensor  # [B, H_plan + 1, 2] long
+    demo_length: torch.Tensor  # [B] long
+    occupancy: torch.Tensor  # [B, T_ogm, H, W] bool
+
+    def __len__(self) -> int:
+        return len(self.scenario_id)
+
+    def to(self, device: torch.device | str) -> Batch:
+        """The batch with every tensor moved to ``device``."""
+        moved = {
+            f.name: (v.to(device) if isinstance(v := getattr(self, f.name), torch.Tensor) else v) for f in fields(self)
+        }
+        return Batch(**moved)
+
+
+def collate_samples(samples: list[TargetSample]) -> Batch:
+    """Stack samples into a :class:`Batch`, trimming padding beyond the batch's largest agent/lane counts."""
+    if not samples:
+        raise ValueError("collate_samples needs at least one sample")
+    na = max(1, max(int(s.agent_count) for s in samples))
+    nm = max(1, max(int(s.lane_count) for s in samples))
+    trim_agents = ("agent_features", "agent_mask", "agent_types")
+    trim_lanes = ("lane_features", "lane_types", "lane_intersection")
+    out: dict[str, object] = {}
+    for name in TargetSample.field_names():
+        if name in _STRING_FIELDS:
+            out[name] = [str(getattr(s, name)) for s in samples]
+            continue
+        array = np.stack([getattr(s, name) for s in samples])
+        if name in trim_agents:
+            array = array[:, :na]
+        elif name in trim_lanes:
+            array = array[:, :nm]
+        tensor = torch.from_numpy(np.ascontiguousarray(array))
+        if tensor.dtype in (torch.int8, torch.int16, torch.int32):
+            tensor = tensor.long()
+        out[name] = tensor
+    return Batch(**out)
