@@ -191,7 +191,10 @@ def _footprint_offsets(grid: GridSpec, headings: np.ndarray, sizes: np.ndarray) 
     step = grid.resolution / 2.0
     max_len = float(size.max(initial=0.0))
     k = int(np.ceil(max_len / step / 2.0))
-    u = np.linspace(-0.5, 0.5, 2 * k + 1) if k > 0 else np.zeros(1)  # fractions of length/width
+    # Fractions of length/width; the box shrinks by a hair so that an edge lying exactly on a cell boundary
+    # does not mark the neighbour cell (which would make occupancy depend on rounding noise).
+    half = 0.5 - 1e-6
+    u = np.linspace(-half, half, 2 * k + 1) if k > 0 else np.zeros(1)
     uu, vv = np.meshgrid(u, u, indexing="ij")
     local = np.stack([uu.ravel(), vv.ravel()], axis=-1)  # [P, 2]
     local = local[None, None] * size[:, None, None, :]  # [N, 1, P, 2]
