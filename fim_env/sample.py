@@ -7,6 +7,7 @@ batches without ragged storage. Agent 0 is always the target.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -14,7 +15,7 @@ import numpy as np
 from fim_env.errors import FiMDataError
 from fim_env.geometry import resample_polyline, to_local, wrap_angle
 from fim_env.grid import GridSpec, demo_path, occupancy_maps
-from fim_env.scenes.scene import Scene
+from fim_env.scenes.scene import Scene, SceneMap
 
 AGENT_FEATURES = ("x", "y", "cos_heading", "sin_heading", "vx", "vy")
 LANE_FEATURES = ("x", "y", "dir_x", "dir_y")
@@ -178,7 +179,9 @@ def build_sample(scene: Scene, target: int, config: SampleConfig) -> TargetSampl
     fut_pos[:avail] = to_local(scene.positions[target, steps], origin, theta)
     fut_pos[~fut_mask] = 0.0
     if not fut_mask[: config.future_steps].any():
-        raise FiMDataError(scene._where, "valid", f"target track {scene.track_ids[target]} observed after the current step")
+        raise FiMDataError(
+            scene._where, "valid", f"target track {scene.track_ids[target]} observed after the current step"
+        )
 
     demo, demo_len, occ = _grid_targets(scene, agents, origin, theta, fut_pos, fut_mask, config)
     tf = config.future_steps
@@ -225,25 +228,53 @@ def _lane_pieces(
     out = np.zeros((nm, ns, len(LANE_FEATURES)), np.float32)
     types = np.zeros(nm, np.int8)
     inter = np.zeros(nm, bool)
-    pieces: list[tuple[float, np.ndarray, int, bool]] = []
-    for lane in scene.map.lanes:
-        local = to_local(lane.centerline, origin, theta)
-        if np.linalg.norm(local, axis=1).min() > config.lane_radius + config.lane_piece_length:
-            continue
+    points, piece_types, piece_inter = _scene_lane_pieces(scene.map, config.lane_piece_length, ns)
+    if len(points) == 0:
+        return out, types, inter, 0
+    local = to_local(points, origin, theta)  # [P, Ns, 2]
+    dmin = np.linalg.norm(local, axis=-1).min(axis=1)  # [P]
+    near = np.flatnonzero(dmin <= config.lane_radius)
+    near = near[np.argsort(dmin[near], kind="stable")][:nm]
+    k = len(near)
+    pts = local[near]  # [k, Ns, 2]
+    direction = np.gradient(pts, axis=1)
+    direction /= np.maximum(np.linalg.norm(direction, axis=-1, keepdims=True), 1e-9)
+    out[:k] = np.concatenate([pts, direction], axis=-1)
+    types[:k] = piece_types[near]
+    inter[:k] = piece_inter[near]
+    return out, types, inter, k
+
+
+_PIECE_CACHE: dict[tuple[int, float, int], tuple[weakref.ref, tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+
+
+def _scene_lane_pieces(
+    scene_map: SceneMap, piece_length: float, num_points: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``[P, Ns, 2]`` lane pieces in the scene frame with their type ids ``[P]`` and intersection flags ``[P]``.
+
+    Cached per map object, because every window and target of a scene shares one map.
+    """
+    key = (id(scene_map), float(piece_length), int(num_points))
+    hit = _PIECE_CACHE.get(key)
+    if hit is not None and hit[0]() is scene_map:
+        return hit[1]
+    points, types, inter = [], [], []
+    for lane in scene_map.lanes:
         type_id = LANE_TYPES.index(lane.lane_type) if lane.lane_type in LANE_TYPES else len(LANE_TYPES) - 1
-        for piece in _split_polyline(local, config.lane_piece_length):
-            pts = resample_polyline(piece, ns)
-            dmin = float(np.linalg.norm(pts, axis=1).min())
-            if dmin <= config.lane_radius:
-                pieces.append((dmin, pts, type_id, lane.is_intersection))
-    pieces.sort(key=lambda p: p[0])
-    for m, (_, pts, type_id, is_inter) in enumerate(pieces[:nm]):
-        direction = np.gradient(pts, axis=0)
-        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
-        out[m] = np.concatenate([pts, direction], axis=1)
-        types[m] = type_id
-        inter[m] = is_inter
-    return out, types, inter, min(len(pieces), nm)
+        for piece in _split_polyline(lane.centerline, piece_length):
+            points.append(resample_polyline(piece, num_points))
+            types.append(type_id)
+            inter.append(lane.is_intersection)
+    result = (
+        np.asarray(points, np.float64).reshape(-1, num_points, 2),
+        np.asarray(types, np.int8),
+        np.asarray(inter, bool),
+    )
+    if len(_PIECE_CACHE) >= 16:
+        _PIECE_CACHE.clear()
+    _PIECE_CACHE[key] = (weakref.ref(scene_map), result)
+    return result
 
 
 def _split_polyline(points: np.ndarray, max_length: float) -> list[np.ndarray]:

@@ -32,7 +32,8 @@ def straight_scene(
     map_lanes = tuple(
         LaneSegment(
             lane_id=str(k),
-            centerline=np.stack([np.linspace(-100, 800, 91), np.full(91, y)], axis=1) @ rot.T + np.array([100.0, -50.0]),
+            centerline=np.stack([np.linspace(-100, 800, 91), np.full(91, y)], axis=1) @ rot.T
+            + np.array([100.0, -50.0]),
             left_neighbor=str(k + 1) if k + 1 < lanes else None,
             right_neighbor=str(k - 1) if k > 0 else None,
         )

@@ -190,7 +190,7 @@ class Scene:
         return replace(
             self,
             frame_rate=self.frame_rate / stride,
-            timestamps=ts,
+            timestamps=ts - ts[0],
             current_index=(self.current_index - offset) // stride,
             positions=self.positions[:, keep],
             headings=self.headings[:, keep],
@@ -247,7 +247,10 @@ class Scene:
             if bad.any():
                 i, j = np.argwhere(bad)[0]
                 raise FiMDataError(
-                    where, name, "finite values at valid steps", f"{value[i, j]} for track {self.track_ids[i]} at step {j}"
+                    where,
+                    name,
+                    "finite values at valid steps",
+                    f"{value[i, j]} for track {self.track_ids[i]} at step {j}",
                 )
         if not 0 <= self.current_index < t:
             raise FiMDataError(where, "current_index", f"an index in [0, {t})", str(self.current_index))
@@ -265,7 +268,9 @@ class Scene:
         for lane in self.map.lanes:
             c = lane.centerline
             if c.ndim != 2 or c.shape[0] < 2 or c.shape[1] != 2 or not np.isfinite(c).all():
-                raise FiMDataError(where, f"lane {lane.lane_id}.centerline", "finite points of shape [P>=2, 2]", _shape(c))
+                raise FiMDataError(
+                    where, f"lane {lane.lane_id}.centerline", "finite points of shape [P>=2, 2]", _shape(c)
+                )
 
     def require_target_present(self, index: int) -> None:
         """Raise unless agent ``index`` is observed at the current step.

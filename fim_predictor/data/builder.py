@@ -216,7 +216,9 @@ def _read_record(path: Path) -> ShardRecord | None:
         return None  # a damaged record means the shard is rebuilt
 
 
-def _write_index(out_dir: Path, header: dict, names: list[str], records: dict[str, ShardRecord], *, complete: bool) -> dict:
+def _write_index(
+    out_dir: Path, header: dict, names: list[str], records: dict[str, ShardRecord], *, complete: bool
+) -> dict:
     skipped: Counter[str] = Counter()
     for record in records.values():
         skipped.update(record.skipped)

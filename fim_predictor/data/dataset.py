@@ -37,7 +37,9 @@ class ShardDataset(Dataset[TargetSample]):
         self.root = Path(root)
         index_path = self.root / "index.json"
         if not index_path.exists():
-            raise FiMDataError(index_path, "index.json", "a dataset folder made by `python -m fim_predictor.data build`")
+            raise FiMDataError(
+                index_path, "index.json", "a dataset folder made by `python -m fim_predictor.data build`"
+            )
         try:
             index = json.loads(index_path.read_text())
         except json.JSONDecodeError as error:
