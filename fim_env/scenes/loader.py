@@ -8,11 +8,16 @@ from pathlib import Path
 from fim_env.errors import FiMDataError
 from fim_env.scenes.scene import Scene
 
-SUFFIXES = {".parquet": "Argoverse 2 scenario", ".pkl": "ScenarioNet scenario", ".csv": "Argoverse 1 sequence"}
+SUFFIXES = {
+    ".parquet": "Argoverse 2 scenario",
+    ".pkl": "ScenarioNet scenario",
+    ".csv": "Argoverse 1 sequence",
+    ".npz": "scene saved by save_scene_npz",
+}
 
 
 def load_scene(path: str | PathLike[str]) -> Scene:
-    """Load a scene file with the reader its suffix names (``.parquet`` AV2, ``.pkl`` ScenarioNet, ``.csv`` AV1).
+    """Load a scene file with the reader its suffix names (see :data:`SUFFIXES`).
 
     Raises:
         FiMDataError: For an unsupported suffix or bad content.
@@ -30,4 +35,8 @@ def load_scene(path: str | PathLike[str]) -> Scene:
         from fim_env.scenes.av1 import load_av1
 
         return load_av1(path)
+    if suffix == ".npz":
+        from fim_env.scenes.scene_io import load_scene_npz
+
+        return load_scene_npz(path)
     raise FiMDataError(path, "suffix", f"one of {', '.join(f'{k} ({v})' for k, v in SUFFIXES.items())}", suffix or "none")

@@ -1,0 +1,221 @@
+"""The highway-env scene generator: shapes, physics consistency, map, determinism, drivers, config errors."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fim_env.errors import FiMDataError
+from fim_env.geometry import wrap_angle
+from fim_env.scenes import AgentType
+from fim_env.scenes.highway import (
+    HighwayConfig,
+    focal_lane_changed,
+    generate_many,
+    generate_scene_list,
+    generate_scenes,
+    make_env,
+)
+from fim_env.scenes.highway_drivers import DriverAssigner, make_ego_autonomous
+
+ENVS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
+
+
+def small_config(env_id: str, **kw) -> HighwayConfig:
+    """Short episodes so the tests stay fast."""
+    extra = {"env_ranges": {"vehicles_count": (12, 16), "lanes_count": (3, 3)}} if env_id.startswith("highway") else {}
+    if env_id.startswith("intersection"):
+        extra["episode_seconds"] = 12.0
+    return HighwayConfig(**{"env_id": env_id, "episode_seconds": 9.0, "window_stride_seconds": 2.0, **extra, **kw})
+
+
+@pytest.fixture(scope="module", params=ENVS)
+def scenes(request):
+    out = generate_scene_list(small_config(request.param), seed=7, num_episodes=1)
+    assert len(out) >= 2, f"{request.param}: expected at least two scenes, got {len(out)}"
+    return out
+
+
+def test_shapes_and_ids(scenes):
+    for s in scenes:
+        assert s.num_steps == 50 and s.current_index == 19 and s.frame_rate == 10.0
+        assert np.allclose(np.diff(s.timestamps), 0.1)
+        assert s.source.startswith("highway-env/")
+        env_id = s.source.split("/", 1)[1]
+        assert s.scenario_id.startswith(f"{env_id}-s7-e0-w")
+        assert s.valid[s.target_indices].all(), "targets are valid over the whole window"
+        assert s.agent_types[s.focal_index] == AgentType.VEHICLE
+        assert np.isfinite(s.positions[s.valid]).all() and np.isfinite(s.headings[s.valid]).all()
+        assert (s.sizes[s.agent_types == AgentType.VEHICLE] == [5.0, 2.0]).all()
+        assert len(set(s.track_ids.tolist())) == s.num_agents
+
+
+def test_velocity_and_heading_match_motion(scenes):
+    """p[t + 1] ~ p[t] + v[t] dt; headings are the body axis, off the motion by highway-env's slip angle only."""
+    offs, slips = [], []
+    for s in scenes:
+        for i in np.flatnonzero(s.agent_types == AgentType.VEHICLE):
+            both = s.valid[i, :-1] & s.valid[i, 1:]
+            step = (s.positions[i, 1:] - s.positions[i, :-1])[both] * s.frame_rate
+            speed = np.linalg.norm(s.velocities[i], axis=1)
+            mean_speed = 0.5 * (speed[:-1] + speed[1:])[both]
+            assert np.abs(np.linalg.norm(step, axis=1) - mean_speed).max(initial=0.0) < 1.0
+            moving = np.linalg.norm(step, axis=1) > 2.0
+            motion = np.arctan2(step[moving, 1], step[moving, 0])
+            vel = s.velocities[i, :-1][both][moving]
+            offs.append(np.abs(wrap_angle(motion - np.arctan2(vel[:, 1], vel[:, 0]))))
+            slips.append(np.abs(wrap_angle(motion - s.headings[i, :-1][both][moving])))
+    offs, slips = np.concatenate(offs), np.concatenate(slips)
+    assert offs.size > 100
+    # the steering command changes within a step (it jitters at 10 Hz), so a few steps are off
+    assert np.quantile(offs, 0.95) < 0.1 and offs.max() < 0.8
+    assert np.median(slips) < 0.05 and slips.max() < 0.8  # slip angle atan(tan(60 deg) / 2) = 0.71 rad at most
+
+
+def _distance_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(np.einsum("psk,sk->ps", points[:, None] - a[None], ab) / np.maximum((ab**2).sum(1), 1e-12), 0, 1)
+    closest = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(points[:, None] - closest, axis=-1).min(axis=1)
+
+
+def test_lanes_and_focal_on_them(scenes):
+    for s in scenes:
+        assert s.map.lanes
+        ids = {lane.lane_id for lane in s.map.lanes}
+        for lane in s.map.lanes:
+            assert lane.lane_type == "VEHICLE"
+            assert set(lane.successors) <= ids and set(lane.predecessors) <= ids
+            assert lane.left_neighbor in ids | {None} and lane.right_neighbor in ids | {None}
+            assert lane.left_boundary.shape == lane.centerline.shape
+            width = np.linalg.norm(lane.left_boundary - lane.right_boundary, axis=1)
+            assert np.allclose(width, s.metadata["lane_widths"][lane.lane_id], atol=1e-6)
+        focal = s.positions[s.focal_index]
+        dist = np.min([_distance_to_polyline(focal, lane.centerline) for lane in s.map.lanes], axis=0)
+        assert dist.max() < 3.0, f"{s.scenario_id}: focal {dist.max():.2f} m from every lane"
+
+
+def test_topology_is_right():
+    """Right-hand traffic by default: lane index i + 1 (highway-env's "right") is on the right (-y) of lane i;
+    unmirrored, it is on the left (+y). Merge has successors."""
+    merge = generate_scene_list(small_config("merge-v0"), seed=0, num_episodes=1)[0]
+    lanes = {lane.lane_id: lane for lane in merge.map.lanes}
+    assert lanes["a->b#0"].right_neighbor == "a->b#1" and lanes["a->b#1"].left_neighbor == "a->b#0"
+    assert lanes["a->b#1"].centerline[:, 1].mean() < lanes["a->b#0"].centerline[:, 1].mean()
+    assert "b->c#0" in lanes["a->b#0"].successors and "a->b#0" in lanes["b->c#0"].predecessors
+    assert not any(lane.is_intersection for lane in merge.map.lanes)
+    inter = generate_scene_list(small_config("intersection-v0"), seed=0, num_episodes=1)[0]
+    flagged = {lane.lane_id for lane in inter.map.lanes if lane.is_intersection}
+    assert flagged and all(lid.startswith("ir") for lid in flagged)
+    assert all(lane.is_intersection for lane in inter.map.lanes if lane.lane_id.startswith("ir"))
+
+
+def test_determinism_and_seed_changes_everything():
+    cfg = small_config("highway-v0")
+    a = generate_scene_list(cfg, seed=3, num_episodes=1)
+    b = generate_scene_list(cfg, seed=3, num_episodes=1)
+    c = generate_scene_list(cfg, seed=4, num_episodes=1)
+    assert [s.scenario_id for s in a] == [s.scenario_id for s in b]
+    for x, y in zip(a, b, strict=True):
+        for name in ("positions", "headings", "velocities", "valid"):
+            np.testing.assert_array_equal(getattr(x, name), getattr(y, name))
+        assert x.focal_index == y.focal_index
+    assert a[0].positions.shape != c[0].positions.shape or not np.allclose(a[0].positions, c[0].positions)
+
+
+def test_generate_many_matches_sequential_and_is_ordered():
+    cfg = small_config("merge-v0")
+    one = list(generate_scenes(cfg, seed=5, num_episodes=3))[:7]
+    seq = generate_many(cfg, seed=5, num_scenes=7, workers=1)
+    par = generate_many(cfg, seed=5, num_scenes=7, workers=2)
+    assert len(par) == 7
+    assert [s.scenario_id for s in seq] == [s.scenario_id for s in one] == [s.scenario_id for s in par]
+    for x, y in zip(one, par, strict=True):
+        np.testing.assert_array_equal(x.positions, y.positions)
+
+
+def test_driver_profiles_set_instance_parameters():
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    def parameters(kind: str) -> np.ndarray:
+        cfg = small_config("highway-v0", driver_mix={kind: 1.0})
+        env = make_env(cfg)
+        u = env.unwrapped
+        u.reset(seed=0)
+        make_ego_autonomous(u)
+        assigner = DriverAssigner(cfg, np.random.default_rng(0))
+        assert all(assigner.assign(v) == kind for v in u.road.vehicles)
+        assert isinstance(u.vehicle, IDMVehicle), "the ego drives itself"
+        return np.array([[v.TIME_WANTED, v.COMFORT_ACC_MAX, v.POLITENESS] for v in u.road.vehicles])
+
+    class_tw = IDMVehicle.TIME_WANTED
+    aggressive, defensive = parameters("aggressive"), parameters("defensive")
+    assert IDMVehicle.TIME_WANTED == class_tw, "class attributes stay untouched"
+    assert aggressive[:, 0].max() < defensive[:, 0].min()
+    assert aggressive[:, 1].min() > defensive[:, 1].max()
+    assert aggressive[:, 2].max() < defensive[:, 2].min()
+    assert len(np.unique(aggressive[:, 0])) == len(aggressive), "each vehicle draws its own values"
+
+
+def test_spawned_vehicles_are_randomised_and_maneuvers_happen():
+    from fim_env.scenes.highway import _record_episode
+
+    cfg = small_config("intersection-v0", episode_seconds=15.0)
+    rec, _, _, assigner = _record_episode(make_env(cfg), cfg, 1, 0)
+    first_seen = rec.valid[: len(rec.objects)].argmax(axis=1)
+    assert (first_seen > 0).sum() >= 2, "vehicles spawned during the episode"
+    assert all(id(v) in assigner.kind_of for v in rec.objects), "every vehicle, spawned ones too, got a driver"
+    assert len(set(assigner.kind_of.values())) >= 2
+    highway = generate_scene_list(small_config("highway-v0", maneuver_focal_prob=1.0), seed=2, num_episodes=1)
+    assert any(focal_lane_changed(s) for s in highway)
+
+
+def test_mirror_y_flips_the_frame():
+    a = generate_scene_list(small_config("merge-v0", mirror_y=False), seed=0, num_episodes=1)[0]
+    b = generate_scene_list(small_config("merge-v0"), seed=0, num_episodes=1)[0]
+    np.testing.assert_allclose(b.positions[..., 1], -a.positions[..., 1])
+    np.testing.assert_allclose(b.headings[b.valid], -a.headings[a.valid])
+    lanes = b.map.lane_by_id()
+    assert lanes["a->b#0"].right_neighbor == "a->b#1"
+    assert a.map.lane_by_id()["a->b#0"].left_neighbor == "a->b#1"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"history_seconds": 0.0}, "history_seconds"),
+        ({"future_seconds": -1.0}, "future_seconds"),
+        ({"driver_mix": {"normal": 0.5, "aggressive": 0.3}}, "sum to 1"),
+        ({"driver_mix": {"reckless": 1.0}}, "unknown driver kinds"),
+        ({"record_hz": 0}, "record_hz"),
+        ({"episode_seconds": 3.0}, "longer than an episode"),
+        ({"initial_speed_factor": (1.2, 0.8)}, "low <= high"),
+    ],
+)
+def test_bad_config_is_rejected(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        HighwayConfig(**kwargs)
+
+
+def test_unknown_env_id_is_rejected():
+    with pytest.raises(ValueError, match="not a highway-env environment"):
+        generate_scenes(HighwayConfig(env_id="no-such-env-v0"), seed=0, num_episodes=1)
+    with pytest.raises(ValueError, match="not a highway-env environment"):
+        generate_many(HighwayConfig(env_id="CartPole-v1"), seed=0, num_scenes=1, workers=1)
+
+
+def test_lane_change_needs_metadata():
+    s = generate_scene_list(small_config("merge-v0"), seed=0, num_episodes=1)[0]
+    with pytest.raises(FiMDataError, match="lane_index"):
+        focal_lane_changed(replace(s, metadata={}))
+
+
+def test_idm_class_attributes_are_restored():
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    before = (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN)
+    generate_scene_list(small_config("intersection-v0"), seed=0, num_episodes=1)  # sets them globally inside
+    assert (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN) == before
