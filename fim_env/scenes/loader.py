@@ -39,4 +39,6 @@ def load_scene(path: str | PathLike[str]) -> Scene:
         from fim_env.scenes.scene_io import load_scene_npz
 
         return load_scene_npz(path)
-    raise FiMDataError(path, "suffix", f"one of {', '.join(f'{k} ({v})' for k, v in SUFFIXES.items())}", suffix or "none")
+    raise FiMDataError(
+        path, "suffix", f"one of {', '.join(f'{k} ({v})' for k, v in SUFFIXES.items())}", suffix or "none"
+    )
