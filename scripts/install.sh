@@ -13,4 +13,7 @@ pip=(.venv/bin/python -m pip --disable-pip-version-check)
 extras="dev"
 for extra in "$@"; do extras="$extras,$extra"; done
 "${pip[@]}" install -q -c constraints.txt -e ".[${extras}]"
+# gymnasium 1.x ignores the gymnasium.envs entry points: a start-up hook registers FiM-Grid-v0 (fim_gym_hook.py).
+site=$(.venv/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")
+echo "import fim_gym_hook; fim_gym_hook.install()" > "$site/fim_gym_hook.pth"
 .venv/bin/python -c "import torch, numpy, fim_env, fim_irl, fim_predictor; print('installed: torch', torch.__version__, 'numpy', numpy.__version__)"

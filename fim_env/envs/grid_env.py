@@ -1,0 +1,490 @@
+"""``FiM-Grid-v0``: one target agent of a driving scene moving on FiM's grid MDP.
+
+The MDP (``DESIGN.md``, "The grid MDP"): states are cells ``(i, j)`` of a :class:`~fim_env.grid.GridSpec` in
+the target-centric frame of the scene's current step (origin at the target, +x along its heading; ``i`` forward,
+``j`` left); actions index a move set (default :data:`fim_irl.MOVES_8`: 9 actions, 0 = stay); dynamics are
+:func:`fim_irl.moves.step_cells` (an off-grid or blocked move leaves the agent in place and
+``info["invalid_move"]`` is True). One step is one cell transition, not one time step: a path is a plan.
+
+Reward and return: a step into cell ``s'`` earns ``R(s')``; reset earns nothing. An episode of ``T`` moves along
+cells ``s_0 .. s_T`` therefore returns ``sum_{t=1..T} R(s_t) = path_sum - R(s_0)``, where ``path_sum`` is the
+score ``fim_irl`` gives the path (``sum_{t=0..T} R(s_t)``, the MaxEnt log-weight). ``R(s_0)`` is the same for
+every path of an episode, so the return ranks paths exactly as ``fim_irl`` does; ``info["start_reward"]`` at
+reset holds it. Episodes are truncated after ``horizon`` moves and terminate on entering a goal cell.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Sequence
+from os import PathLike
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from fim_env.envs.episode import Episode, RewardSource, build_episode
+from fim_env.envs.observations import WindowBuilder, make_observation_space, normalise_reward
+from fim_env.envs.sources import SceneDataset, SceneLike, as_scene
+from fim_env.envs.tabular import TabularMDP, build_tabular
+from fim_env.grid import GridSpec
+from fim_env.rewards import FEATURE_NAMES, FeatureReward
+from fim_env.scenes.scene import Scene
+from fim_irl.moves import MOVES_8, moves_tensor, step_cells
+
+__all__ = ["FiMGridEnv"]
+
+_RESET_OPTIONS = ("scene", "scene_index", "target")
+
+
+class FiMGridEnv(gym.Env):
+    """A scene's target agent on the grid MDP, with a reward map from a learned model or map features.
+
+    Args:
+        scene: The scene: a :class:`Scene`, a path to any file :func:`fim_env.scenes.loader.load_scene` reads
+            (``.parquet`` AV2, ``.pkl`` ScenarioNet, ``.csv`` AV1, ``.npz`` saved scene), or ``None``: the first
+            scene of ``dataset``, or else the bundled highway-env scene.
+        dataset: Scenes for :meth:`reset` to pick from: a list of scenes / paths, a folder (searched recursively
+            for scene files), or a :class:`SceneDataset`. Each reset without options draws one uniformly with
+            ``self.np_random`` (so it is deterministic per seed); ``options={"scene_index": k}`` picks one.
+        target: The target agent, for every scene: an agent index, a track id (``str``) or ``None`` (each
+            scene's focal agent). ``options={"target": ...}`` overrides it for one reset.
+        grid: The grid (default 32 x 32 cells of 2 m, the agent a quarter of the way along +x).
+        horizon: Moves per episode ``T`` (truncation), default 30.
+        reward: The reward map: a ``[H, W]`` array (the same for every scene), a callable
+            ``(scene, target_index) -> [H, W]``, an object with ``reward_map(scene, target_index)`` (e.g. a
+            trained FiM predictor), or a :class:`FeatureReward`; ``None``: ``FeatureReward()``. Maps must match
+            the grid's shape and be finite.
+        observation: ``"dict"`` (default), ``"window"`` or ``"cell"``; see :mod:`fim_env.envs.observations`.
+        window_size: ``k``, the odd side of the egocentric window (default 11).
+        flatten_window: Give the window as a flat ``[C * k * k]`` vector instead of ``[C, k, k]``.
+        blocked: Optional ``[H, W]`` bool of cells that cannot be entered (for every scene).
+        block_offroad: Also block the off-road cells of each scene (the start cell is never blocked).
+        moves: Move set ``[A, 2]`` of ``(di, dj)`` (default :data:`fim_irl.MOVES_8`; :data:`fim_irl.MOVES_4`).
+        demo_future_steps: Scene steps of the target's future the demonstration (:attr:`demo_cells`) and the
+            ground truth of :attr:`future` are taken from; None: all observed ones. ``fim_env.sample`` uses 30
+            (3 s at 10 Hz) for GRT-S, 45 / 60 for GRT-M / L.
+        goal_cells: Optional ``[G, 2]`` cells ``(i, j)`` whose entry terminates an episode.
+        terminate_at_goal: Also terminate on entering the demonstration's last cell (when the target's future
+            is known). A stay on a goal cell counts as entering it.
+        obs_features: Parameters (``sigma``, ``lane_half_width``) of the lane / off-road / occupancy maps of the
+            window when ``reward`` is not a :class:`FeatureReward` (which is used itself otherwise).
+        render_mode: ``"rgb_array"`` or ``"human"`` (see :mod:`fim_env.envs.render`), or None.
+        cell_pixels: Pixels per cell side in rendered frames.
+    """
+
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 4}
+
+    def __init__(
+        self,
+        scene: SceneLike | None = None,
+        *,
+        dataset: Sequence[SceneLike] | str | PathLike | SceneDataset | None = None,
+        target: int | str | None = None,
+        grid: GridSpec | None = None,
+        horizon: int = 30,
+        reward: RewardSource | None = None,
+        observation: str = "dict",
+        window_size: int = 11,
+        flatten_window: bool = False,
+        blocked: np.ndarray | None = None,
+        block_offroad: bool = False,
+        moves: Sequence[Sequence[int]] = MOVES_8,
+        demo_future_steps: int | None = None,
+        goal_cells: np.ndarray | Sequence[Sequence[int]] | None = None,
+        terminate_at_goal: bool = False,
+        obs_features: FeatureReward | None = None,
+        render_mode: str | None = None,
+        cell_pixels: int = 8,
+    ) -> None:
+        self.grid = GridSpec() if grid is None else grid
+        if not isinstance(self.grid, GridSpec):
+            raise ValueError(f"grid must be a GridSpec, got {type(self.grid).__name__}")
+        if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        self.horizon = int(horizon)
+        self.moves: tuple[tuple[int, int], ...] = tuple(tuple(m) for m in moves_tensor(moves).tolist())
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.cell_pixels = int(cell_pixels)
+        self.observation_mode = observation
+        self.window_size = window_size
+        self.flatten_window = bool(flatten_window)
+        self.observation_space = make_observation_space(
+            observation, self.grid, window_size, flatten=self.flatten_window
+        )
+        self.action_space = spaces.Discrete(len(self.moves))
+
+        self._reward = FeatureReward(grid=self.grid) if reward is None else reward
+        self._obs_features = FeatureReward(grid=self.grid) if obs_features is None else obs_features
+        self._blocked = None if blocked is None else self._check_mask(blocked, "blocked")
+        self._block_offroad = bool(block_offroad)
+        self._goal_cells = self._check_goal_cells(goal_cells)
+        self._terminate_at_goal = bool(terminate_at_goal)
+        if demo_future_steps is not None and (isinstance(demo_future_steps, bool) or int(demo_future_steps) < 1):
+            raise ValueError(f"demo_future_steps must be None or an integer >= 1, got {demo_future_steps!r}")
+        self._demo_future_steps = None if demo_future_steps is None else int(demo_future_steps)
+        self._target = target
+        self.dataset = None if dataset is None else SceneDataset(dataset)
+        self._base_scene = as_scene(scene) if (scene is not None or self.dataset is None) else self.dataset[0]
+        self._cache: OrderedDict[tuple[int, int], Episode] = OrderedDict()
+        self._overlay: dict[str, Any] = {}
+        self._figure = None
+        # Validate the first episode now, so bad targets and reward maps fail at construction.
+        self._episode = self._make_episode(self._base_scene, target)
+        self._scene_index: int | None = 0 if (scene is None and self.dataset is not None) else None
+        self._begin()
+
+    # ------------------------------------------------------------------ construction helpers
+    def _check_mask(self, mask: Any, name: str) -> np.ndarray:
+        arr = np.asarray(mask)
+        if arr.shape != self.grid.shape or arr.dtype != np.bool_:
+            raise ValueError(
+                f"{name} must be a bool array of shape {list(self.grid.shape)}, got {arr.dtype} {arr.shape}"
+            )
+        return arr.copy()
+
+    def _check_goal_cells(self, cells: Any) -> np.ndarray | None:
+        if cells is None:
+            return None
+        arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+        if not self.grid.contains(arr).all():
+            raise ValueError(
+                f"goal_cells must lie on the {self.grid.height} x {self.grid.width} grid, got {arr.tolist()}"
+            )
+        return arr
+
+    def _make_episode(self, scene: Scene, target: int | str | None) -> Episode:
+        from fim_env.rewards import resolve_target
+
+        index = resolve_target(scene, target)
+        key = (id(scene), index)
+        hit = self._cache.get(key)
+        if hit is not None and hit.scene is scene:
+            self._cache.move_to_end(key)
+            return hit
+        episode = build_episode(
+            scene,
+            index,
+            grid=self.grid,
+            horizon=self.horizon,
+            reward=self._reward,
+            obs_features=self._obs_features,
+            blocked=self._blocked,
+            block_offroad=self._block_offroad,
+            goal_cells=self._goal_cells,
+            terminate_at_goal=self._terminate_at_goal,
+            demo_future_steps=self._demo_future_steps,
+        )
+        self._cache[key] = episode
+        if len(self._cache) > 16:
+            self._cache.popitem(last=False)
+        return episode
+
+    def _begin(self) -> None:
+        ep = self._episode
+        self._cell: tuple[int, int] = tuple(self.grid.agent_cell)
+        self._t = 0
+        self._path: list[tuple[int, int]] = [self._cell]
+        self._done = False
+        self._overlay = {}
+        if self.observation_mode != "cell":
+            static = np.stack(
+                [normalise_reward(ep.reward), ep.feature("lane"), ep.feature("offroad"), ep.feature("occupancy")]
+            )
+            self._window = WindowBuilder(static, self.window_size)
+            self._window.visit(self._cell)
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Start an episode at the target's cell.
+
+        Args:
+            seed: Seeds ``self.np_random`` (the dataset draw).
+            options: ``{"scene": Scene | path}`` or ``{"scene_index": k}`` (into ``dataset``) picks the scene,
+                ``{"target": index | track id}`` the target. Without a scene option a dataset env draws a
+                scene at random; one without a dataset keeps its scene.
+
+        Returns:
+            ``(observation, info)``; ``info`` as in :meth:`step` plus ``start_reward``, ``scene_id``,
+            ``track_id`` and ``scene_index`` (None when the scene did not come from the dataset).
+
+        Raises:
+            ValueError: Unknown options or a bad scene index.
+            FiMDataError: An unknown / unobserved target or an unreadable scene file.
+        """
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = sorted(set(options) - set(_RESET_OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown reset options {unknown}; known: {list(_RESET_OPTIONS)}")
+        if "scene" in options and "scene_index" in options:
+            raise ValueError("give either options['scene'] or options['scene_index'], not both")
+        scene = self._episode.scene
+        if "scene" in options:
+            scene, self._scene_index = as_scene(options["scene"]), None
+        elif "scene_index" in options:
+            if self.dataset is None:
+                raise ValueError("options['scene_index'] needs a dataset")
+            k = options["scene_index"]
+            if isinstance(k, bool) or not isinstance(k, int | np.integer) or not 0 <= k < len(self.dataset):
+                raise ValueError(f"options['scene_index'] must be an integer in [0, {len(self.dataset)}), got {k!r}")
+            scene, self._scene_index = self.dataset[int(k)], int(k)
+        elif self.dataset is not None:
+            k = int(self.np_random.integers(len(self.dataset)))
+            scene, self._scene_index = self.dataset[k], k
+        self._episode = self._make_episode(scene, options.get("target", self._target))
+        self._begin()
+        info = self._info(invalid=False)
+        info.update(
+            start_reward=float(self._episode.reward[self._cell]),
+            scene_id=str(scene.scenario_id),
+            track_id=str(scene.track_ids[self._episode.target]),
+            scene_index=self._scene_index,
+        )
+        if self.render_mode == "human":
+            self._render_human()
+        return self._observation(), info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        """Take one move.
+
+        Args:
+            action: An integer in ``[0, A)`` (index into :attr:`moves`).
+
+        Returns:
+            ``(observation, reward, terminated, truncated, info)``: ``reward = R(next cell)``; ``terminated`` on
+            entering a goal cell; ``truncated`` after ``horizon`` moves. ``info``: ``cell`` ``(i, j)``,
+            ``position`` ``[2]`` metres of the cell centre in the grid frame, ``step`` (moves taken),
+            ``invalid_move``, ``demo_cell`` (the demonstration's cell after as many moves, or None).
+
+        Raises:
+            ValueError: If the action is not in the action space.
+        """
+        a = self._check_action(action)
+        nxt, bad = step_cells(
+            np.asarray(self._cell, np.int64),
+            np.int64(a),
+            shape=self.grid.shape,
+            valid=self._episode.valid,
+            moves=self.moves,
+        )
+        self._cell = (int(nxt[0]), int(nxt[1]))
+        self._t += 1
+        self._path.append(self._cell)
+        if self.observation_mode != "cell":
+            self._window.visit(self._cell)
+        reward = float(self._episode.reward[self._cell])
+        terminated = bool(self._episode.goal[self._cell])
+        truncated = bool(self._t >= self.horizon and not terminated)
+        self._done = terminated or truncated
+        info = self._info(invalid=bool(bad))
+        if self.render_mode == "human":
+            self._render_human()
+        return self._observation(), reward, terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """``rgb_array``: ``uint8 [H * p, W * p, 3]`` frame (forward up, left to the left); ``human``: None."""
+        if self.render_mode == "rgb_array":
+            return self.render_frame()
+        if self.render_mode == "human":
+            self._render_human()
+        return None
+
+    def close(self) -> None:
+        """Close the human-mode window, if any (safe to call more than once)."""
+        if self._figure is not None:
+            from fim_env.envs.render import close_figure
+
+            close_figure(self._figure)
+            self._figure = None
+
+    # ------------------------------------------------------------------ internals
+    def _check_action(self, action: Any) -> int:
+        if isinstance(action, np.ndarray) and action.shape == ():
+            action = action.item()
+        if isinstance(action, bool | np.bool_) or not isinstance(action, int | np.integer):
+            raise ValueError(f"action must be an integer in [0, {self.action_space.n}), got {action!r}")
+        if not 0 <= int(action) < self.action_space.n:
+            raise ValueError(f"action {int(action)} is outside the action space Discrete({self.action_space.n})")
+        return int(action)
+
+    def _observation(self) -> Any:
+        cell = np.int64(self._cell[0] * self.grid.width + self._cell[1])
+        if self.observation_mode == "cell":
+            return int(cell)
+        window = self._window.window(self._cell)
+        if self.flatten_window:
+            window = window.reshape(-1)
+        if self.observation_mode == "window":
+            return window
+        step = np.asarray([min(self._t, self.horizon) / self.horizon], np.float32)
+        return {"cell": cell, "window": window, "step": step}
+
+    def _info(self, *, invalid: bool) -> dict[str, Any]:
+        demo = self._episode.demo_cells
+        demo_cell = None if demo is None else tuple(int(v) for v in demo[min(self._t, self.horizon)])
+        return {
+            "cell": self._cell,
+            "position": self.grid.cells_to_metres(np.asarray(self._cell)),
+            "step": self._t,
+            "invalid_move": invalid,
+            "demo_cell": demo_cell,
+        }
+
+    def _render_human(self) -> None:
+        from fim_env.envs.render import display_available, show_human
+
+        frame = self.render_frame() if (self._figure is not None or display_available()) else None
+        self._figure = show_human(frame, self._figure, fps=self.metadata["render_fps"])
+
+    # ------------------------------------------------------------------ MDP access
+    @property
+    def episode(self) -> Episode:
+        """The current episode's scene, target and maps."""
+        return self._episode
+
+    @property
+    def scene(self) -> Scene:
+        """The current scene."""
+        return self._episode.scene
+
+    @property
+    def target_index(self) -> int:
+        """The current target's agent index."""
+        return self._episode.target
+
+    @property
+    def reward_map(self) -> np.ndarray:
+        """``[H, W]`` float32 reward map of the current episode (a copy)."""
+        return self._episode.reward.copy()
+
+    @property
+    def features(self) -> np.ndarray:
+        """``[F, H, W]`` float32 feature maps (:data:`fim_env.rewards.FEATURE_NAMES`) of the current episode."""
+        return self._episode.features.copy()
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        """Names of the :attr:`features` channels."""
+        return FEATURE_NAMES
+
+    @property
+    def valid(self) -> np.ndarray:
+        """``[H, W]`` bool enterable cells (``~blocked``)."""
+        return self._episode.valid.copy()
+
+    @property
+    def start_cell(self) -> tuple[int, int]:
+        """The agent's cell at reset (``grid.agent_cell``)."""
+        return tuple(self.grid.agent_cell)
+
+    @property
+    def cell(self) -> tuple[int, int]:
+        """The agent's current cell."""
+        return self._cell
+
+    @property
+    def path(self) -> np.ndarray:
+        """``[t + 1, 2]`` int64 cells visited this episode, the start first."""
+        return np.asarray(self._path, np.int64)
+
+    @property
+    def demo_cells(self) -> np.ndarray | None:
+        """``[T + 1, 2]`` int64 ground-truth future rasterised by :func:`fim_env.grid.demo_path`, or None."""
+        ep = self._episode
+        return None if ep.demo_cells is None else ep.demo_cells.copy()
+
+    @property
+    def demo_length(self) -> int:
+        """Real moves of :attr:`demo_cells` (the rest is stay padding)."""
+        return self._episode.demo_length
+
+    @property
+    def future(self) -> np.ndarray:
+        """``[Tf, 2]`` float64 ground-truth future in grid-frame metres (empty when unknown)."""
+        return self._episode.future.copy()
+
+    def path_return(self, cells: np.ndarray) -> float:
+        """The env return of a cell path ``[P + 1, 2]`` (start first): ``sum_{t>=1} R(cells[t])``."""
+        c = np.asarray(cells, np.int64).reshape(-1, 2)
+        return float(self._episode.reward[c[1:, 0], c[1:, 1]].astype(np.float64).sum())
+
+    def tabular(self) -> TabularMDP:
+        """The current episode's MDP as arrays (sparse next-state form, reward, start, horizon, goals)."""
+        ep = self._episode
+        return build_tabular(
+            reward=ep.reward,
+            valid=ep.valid,
+            moves=self.moves,
+            start=self.start_cell,
+            horizon=self.horizon,
+            terminal=ep.goal,
+        )
+
+    def optimal_return(self) -> float:
+        """The best return of an episode (finite-horizon hard value iteration on :meth:`tabular`)."""
+        return self.tabular().optimal_return()
+
+    def soft_policy(self, *, dtype: Any = None) -> Any:
+        """``fim_irl.soft_value_iteration`` on this episode (batch of 1; goal cells are not absorbing there).
+
+        Args:
+            dtype: torch dtype of the reward (default ``torch.float64``).
+
+        Returns:
+            A ``fim_irl.SoftVIResult`` with ``start`` set; ``fim_irl.sample_rollouts(result, num_samples=L)``
+            samples GRTs, ``result.policy`` is ``[1, T, A, H, W]``.
+        """
+        import torch
+
+        from fim_irl import soft_value_iteration
+
+        ep = self._episode
+        reward = torch.as_tensor(ep.reward, dtype=dtype or torch.float64)[None]
+        return soft_value_iteration(
+            reward,
+            horizon=self.horizon,
+            valid=torch.as_tensor(ep.valid)[None],
+            moves=self.moves,
+            start=torch.as_tensor(self.start_cell, dtype=torch.long)[None],
+        )
+
+    # ------------------------------------------------------------------ rendering
+    def set_overlay(self, *, grts: np.ndarray | None = None, show_demo: bool = True) -> None:
+        """What :meth:`render` draws on top of the episode until the next reset.
+
+        Args:
+            grts: ``[L, P, 2]`` cell paths (e.g. ``fim_irl.sample_rollouts(...).cells[0]``), or None.
+            show_demo: Draw the demonstration path.
+        """
+        if grts is not None:
+            if hasattr(grts, "detach"):
+                grts = grts.detach().cpu().numpy()
+            grts = np.asarray(grts, np.int64)
+            if grts.ndim == 2:
+                grts = grts[None]
+            if grts.ndim != 3 or grts.shape[-1] != 2:
+                raise ValueError(f"grts must be [L, P, 2] cells, got shape {list(grts.shape)}")
+        self._overlay = {"grts": grts, "show_demo": bool(show_demo)}
+
+    def render_frame(self) -> np.ndarray:
+        """The current frame as ``uint8 [H * p, W * p, 3]``, whatever the render mode."""
+        from fim_env.envs.render import render_episode
+
+        ep = self._episode
+        return render_episode(
+            grid=self.grid,
+            reward=ep.reward,
+            lanes=ep.lanes,
+            offroad=ep.feature("offroad") > 0.5,
+            blocked=~ep.valid,
+            occupancy=ep.feature("occupancy") > 0.5,
+            path=self.path,
+            demo=ep.demo_cells if self._overlay.get("show_demo", True) else None,
+            grts=self._overlay.get("grts"),
+            goal=ep.goal,
+            cell_pixels=self.cell_pixels,
+        )
