@@ -1,0 +1,111 @@
+"""Shift / neighbour primitives over ``[..., H, W]`` tensors (internal).
+
+"Neighbour gather" for a move ``(di, dj)`` means ``y[..., i, j] = x[..., i + di, j + dj]`` where the target is on
+the grid (and a fill value elsewhere). No dense transition matrix is ever formed.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def gather_shifted(x: torch.Tensor, di: int, dj: int, fill: float) -> torch.Tensor:
+    """``y[..., i, j] = x[..., i + di, j + dj]`` if on the grid else ``fill`` (a new tensor, autograd-friendly)."""
+    H, W = x.shape[-2:]
+    p = max(abs(di), abs(dj))
+    if p == 0:
+        return x
+    xp = torch.nn.functional.pad(x, (p, p, p, p), value=fill)
+    return xp[..., p + di : p + di + H, p + dj : p + dj + W]
+
+
+def stack_neighbours(x: torch.Tensor, moves: list[tuple[int, int]], fill: float) -> torch.Tensor:
+    """``[B, H, W]`` -> ``[B, A, H, W]`` with ``out[:, a, i, j] = x[:, (i, j) + move_a]`` (``fill`` off-grid).
+
+    One padded copy of ``x``; every move is a strided view of it (no per-move padding).
+    """
+    p = max(max(abs(di), abs(dj)) for di, dj in moves)
+    H, W = x.shape[-2:]
+    xp = torch.nn.functional.pad(x, (p, p, p, p), value=fill) if p else x
+    return torch.stack([xp[..., p + di : p + di + H, p + dj : p + dj + W] for di, dj in moves], dim=-3)
+
+
+class GutterGrid:
+    """Flat, contiguous "gutter" layout of a batch of grids for fast neighbour sums (internal).
+
+    A ``[B, H, W]`` grid is stored as ``[B, Hp, Wp]`` with ``Hp = H + 2p + 1`` (``p + 1`` gutter rows above, ``p``
+    below) and
+    ``Wp = W + p`` (``p`` zero columns on the right), ``p`` = the largest move offset, then flattened to
+    ``B * Hp * Wp``. A move ``(di, dj)`` is then a *flat* shift by ``di * Wp + dj``: a row that runs off the left
+    or right edge lands in a gutter column, one that runs off the top or bottom lands in a gutter row, so every
+    neighbour sum is a handful of contiguous 1-D slice additions over the whole batch at once. Gutter cells are
+    treated as blocked (value ``-inf``, weight 0), which keeps them out of every sum.
+    """
+
+    def __init__(self, B: int, H: int, W: int, moves: list[tuple[int, int]]) -> None:
+        self.B, self.H, self.W = B, H, W
+        self.p = p = max(1, max(max(abs(di), abs(dj)) for di, dj in moves))
+        self.top = p + 1
+        self.Hp, self.Wp = H + 2 * p + 1, W + p
+        self.L = self.Hp * self.Wp
+        self.n = B * self.L
+        self.moves = moves
+        dis = sorted({m[0] for m in moves})
+        djs = sorted({m[1] for m in moves})
+        self.separable = len(dis) * len(djs) == len(moves) and len(moves) > 1
+        self.row_offsets = [di * self.Wp for di in dis]
+        self.col_offsets = list(djs)
+        self.offsets = [di * self.Wp + dj for di, dj in moves]
+
+    def pad(self, x: torch.Tensor, fill: float) -> torch.Tensor:
+        """``[..., B, H, W]`` -> flat ``[..., B * L]`` with ``fill`` in the gutters (a new contiguous tensor)."""
+        p = self.top
+        lead = x.shape[:-3]
+        out = torch.full((*lead, self.B, self.Hp, self.Wp), fill, dtype=x.dtype, device=x.device)
+        out[..., p : p + self.H, : self.W] = x
+        return out.reshape(*lead, self.n)
+
+    def interior(self, flat: torch.Tensor) -> torch.Tensor:
+        """Flat ``[..., B * L]`` -> the on-grid view ``[..., B, H, W]``."""
+        p = self.top
+        v = flat.view(*flat.shape[:-1], self.B, self.Hp, self.Wp)
+        return v[..., p : p + self.H, : self.W]
+
+    def flat_index(self, b: torch.Tensor, i: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
+        """Flat positions of cells ``(b, i, j)`` (any broadcastable integer tensors)."""
+        return b * self.L + (i + self.top) * self.Wp + j
+
+    @staticmethod
+    def _shift_sum(out: torch.Tensor, x: torch.Tensor, offsets: list[int], lo: int, hi: int) -> None:
+        """``out[k] = sum_d x[k + d]`` for ``lo <= k < hi``."""
+        parts = [x[lo + d : hi + d] for d in offsets]
+        o = out[lo:hi]
+        if len(parts) == 1:
+            o.copy_(parts[0])
+            return
+        torch.add(parts[0], parts[1], out=o)
+        for q in parts[2:]:
+            o.add_(q)
+
+    def written_range(self) -> tuple[int, int]:
+        """``(lo, hi)``: the flat range :meth:`neighbour_sum` writes."""
+        n, p, Wp = self.n, self.p, self.Wp
+        q = p * Wp + p
+        return q, n - q
+
+    def neighbour_sum(self, x: torch.Tensor, out: torch.Tensor, tmp: torch.Tensor, sign: int = 1) -> torch.Tensor:
+        """``out[k] = sum_a x[k + sign * offset_a]`` over on-grid cells (flat ``[B * L]``; ``x`` zero in gutters).
+
+        ``out`` and ``tmp`` are ``[B * L]`` buffers; only ``out[lo:hi]`` (:meth:`written_range`, which covers
+        every on-grid cell) is written, so the rest of ``out`` must be zero already; ``tmp`` needs no init.
+        ``sign = -1`` sums over the reversed moves (the transpose, used by the forward pass).
+        """
+        n, p, Wp = self.n, self.p, self.Wp
+        if self.separable:
+            q = p * Wp
+            self._shift_sum(tmp, x, [sign * d for d in self.row_offsets], q, n - q)
+            self._shift_sum(out, tmp, [sign * d for d in self.col_offsets], q + p, n - q - p)
+        else:
+            q = p * Wp + p
+            self._shift_sum(out, x, [sign * d for d in self.offsets], q, n - q)
+        return out

@@ -1,0 +1,411 @@
+"""MaxEnt IRL learners on grid MDPs: linear (Ziebart et al. 2008) and deep (any ``nn.Module`` reward).
+
+Both fit a reward to demonstrations: scene ``n`` has per-cell features ``features[n] [F, H, W]``, a start cell
+and a demo path (conventions of :func:`fim_irl.prepare_demo`). Several demos of one scene are passed as several
+rows (``features.expand`` costs no memory).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import nn
+
+from ._checks import check_horizon, check_start, check_valid
+from .loss import maxent_irl_loss, prepare_demo
+from .moves import MOVES_8
+from .soft_vi import soft_value_iteration, state_visitation
+
+__all__ = ["DeepMaxEntResult", "LinearMaxEntResult", "feature_counts", "fit_deep_maxent", "fit_linear_maxent"]
+
+
+def feature_counts(features: torch.Tensor, visitation: torch.Tensor) -> torch.Tensor:
+    """Feature counts ``sum_s visitation[b, s] * features[b, :, s]``.
+
+    Args:
+        features: ``[B, F, H, W]`` per-cell features.
+        visitation: ``[B, H, W]`` visitation (expected SVF or demo counts).
+
+    Returns:
+        ``[B, F]``.
+    """
+    if features.ndim != 4 or visitation.ndim != 3 or features.shape[:1] + features.shape[2:] != visitation.shape:
+        raise ValueError(
+            f"features must be [B, F, H, W] and visitation [B, H, W] with matching B, H, W; got "
+            f"{tuple(features.shape)} and {tuple(visitation.shape)}"
+        )
+    return torch.einsum("bfhw,bhw->bf", features, visitation.to(features.dtype))
+
+
+@dataclass
+class LinearMaxEntResult:
+    """Result of :func:`fit_linear_maxent`.
+
+    Attributes:
+        weights: ``[F]`` learned ``theta`` (reward = ``features . theta``).
+        history: Mean negative log-likelihood per demo before each update.
+        grad_norm: ``||expected - empirical feature counts||`` before each update.
+        expected_counts: ``[F]`` mean expected feature counts of the final weights (over all demos).
+        empirical_counts: ``[F]`` mean feature counts of the demos.
+        steps: Number of updates taken.
+        converged: True if the gradient norm fell below ``tol``.
+    """
+
+    weights: torch.Tensor
+    history: list[float] = field(default_factory=list)
+    grad_norm: list[float] = field(default_factory=list)
+    expected_counts: torch.Tensor | None = None
+    empirical_counts: torch.Tensor | None = None
+    steps: int = 0
+    converged: bool = False
+
+    def reward(self, features: torch.Tensor) -> torch.Tensor:
+        """``[B, H, W]`` reward of ``features [B, F, H, W]`` under the learned weights."""
+        return torch.einsum("bfhw,f->bhw", features, self.weights.to(features.dtype))
+
+
+@dataclass
+class DeepMaxEntResult:
+    """Result of :func:`fit_deep_maxent`.
+
+    Attributes:
+        model: The trained module (the same object that was passed in).
+        history: Mean loss per epoch.
+        step_losses: Loss of every mini-batch step.
+    """
+
+    model: nn.Module
+    history: list[float] = field(default_factory=list)
+    step_losses: list[float] = field(default_factory=list)
+
+
+def _check_common(features, demo_path, start, horizon, valid, demo_length, moves):
+    if (
+        not isinstance(features, torch.Tensor)
+        or features.ndim != 4
+        or features.dtype
+        not in (
+            torch.float32,
+            torch.float64,
+        )
+    ):
+        got = tuple(features.shape) if isinstance(features, torch.Tensor) else type(features).__name__
+        raise ValueError(f"features must be a float tensor [N, F, H, W], got {got}")
+    N, F, H, W = features.shape
+    T = check_horizon(horizon)
+    vmask = check_valid(valid, (N, H, W))
+    st = check_start(start, N, H, W, vmask, features.device)
+    demo = prepare_demo(
+        demo_path,
+        start=st,
+        horizon=T,
+        shape=(N, H, W),
+        valid=vmask,
+        demo_length=demo_length,
+        moves=moves,
+        dtype=features.dtype,
+    )
+    return N, F, H, W, T, vmask, st, demo
+
+
+def fit_linear_maxent(
+    features: torch.Tensor,
+    *,
+    demo_path: torch.Tensor,
+    start: torch.Tensor,
+    horizon: int,
+    valid: torch.Tensor | None = None,
+    demo_length: torch.Tensor | None = None,
+    moves: Sequence[Sequence[int]] | torch.Tensor = MOVES_8,
+    steps: int = 200,
+    lr: float = 0.1,
+    optimizer: Literal["adam", "sgd"] = "adam",
+    l2: float = 0.0,
+    init: torch.Tensor | None = None,
+    batch_size: int | None = None,
+    generator: torch.Generator | None = None,
+    tol: float = 0.0,
+    scene_index: torch.Tensor | None = None,
+    callback: Callable[[int, torch.Tensor, float], None] | None = None,
+) -> LinearMaxEntResult:
+    """Linear MaxEnt IRL: ``R_n = features_n . theta``, gradient = expected - empirical feature counts.
+
+    Minimises the mean NLL of the demos (plus ``l2/2 ||theta||^2``). Each update solves soft VI on the current
+    reward, computes the expected SVF from each demo's start, and steps ``theta`` along
+    ``mean_n (phi_n . SVF_n - phi_n . demo_n) + l2 theta`` with Adam or plain gradient descent.
+
+    Args:
+        features: ``[N, F, H, W]`` float per-cell features of the ``N`` demos' scenes.
+        demo_path: ``[N, Ld, 2]`` demo cells (see :func:`fim_irl.prepare_demo`).
+        start: ``[N, 2]`` long start cells.
+        horizon: ``T >= 1``.
+        valid: Optional ``[N, H, W]`` bool mask.
+        demo_length: Optional ``[N]`` demo lengths.
+        moves: Move set.
+        steps: Number of updates.
+        lr: Learning rate.
+        optimizer: ``"adam"`` or ``"sgd"`` (gradient descent).
+        l2: L2 penalty on ``theta``.
+        init: ``[F]`` initial weights (default zeros).
+        batch_size: Demos per update (None: all, deterministic full-batch gradient).
+        generator: ``torch.Generator`` for mini-batch shuffling.
+        tol: Stop when the full-batch gradient norm is below ``tol`` (checked with ``batch_size=None`` only).
+        scene_index: Optional ``[N]`` long: demo ``n`` belongs to scene ``scene_index[n]``; then ``features``,
+            ``start`` and ``valid`` are per *scene* (``[S, ...]``) and each update solves the ``S`` scenes once
+            (many demos per scene cost no extra solves). Not combinable with ``batch_size``.
+        callback: Called as ``callback(step, theta, loss)`` after each update.
+
+    Returns:
+        :class:`LinearMaxEntResult`.
+
+    Raises:
+        ValueError: On bad inputs (see :func:`fim_irl.maxent_irl_loss`) or a bad ``optimizer``.
+    """
+    if optimizer not in ("adam", "sgd"):
+        raise ValueError(f"optimizer must be 'adam' or 'sgd', got {optimizer!r}")
+    if scene_index is not None:
+        return _fit_linear_grouped(
+            features,
+            demo_path,
+            start,
+            horizon,
+            valid,
+            demo_length,
+            moves,
+            steps,
+            lr,
+            optimizer,
+            l2,
+            init,
+            tol,
+            scene_index,
+            callback,
+        )
+    N, F, H, W, T, vmask, st, demo = _check_common(features, demo_path, start, horizon, valid, demo_length, moves)
+    emp_all = feature_counts(features, demo.counts)  # [N, F]
+    theta = torch.zeros(F, dtype=features.dtype) if init is None else init.detach().clone().to(features.dtype)
+    if theta.shape != (F,):
+        raise ValueError(f"init must have shape [{F}], got {tuple(theta.shape)}")
+    theta = nn.Parameter(theta.to(features.device))
+    opt = torch.optim.Adam([theta], lr=lr) if optimizer == "adam" else torch.optim.SGD([theta], lr=lr)
+    result = LinearMaxEntResult(weights=theta.detach())
+
+    def evaluate(idx):
+        f = features if idx is None else features[idx]
+        v = None if vmask is None else (vmask if idx is None else vmask[idx])
+        s = st if idx is None else st[idx]
+        with torch.no_grad():
+            r = torch.einsum("bfhw,f->bhw", f, theta)
+            res = soft_value_iteration(r, horizon=T, valid=v, moves=moves, start=s)
+            svf = state_visitation(res).svf
+            exp_c = feature_counts(f, svf)
+            counts = demo.counts if idx is None else demo.counts[idx]
+            demo_r = torch.where(counts > 0, r * counts, torch.zeros_like(counts)).sum(dim=(1, 2))
+            loss = (res.log_z - demo_r).mean()
+        emp = emp_all if idx is None else emp_all[idx]
+        return loss, exp_c.mean(0), emp.mean(0)
+
+    for k in range(steps):
+        idx = None
+        if batch_size is not None and batch_size < N:
+            idx = torch.randperm(N, generator=generator)[:batch_size].to(features.device)
+        loss, exp_c, emp = evaluate(idx)
+        grad = exp_c - emp + l2 * theta.detach()
+        gn = float(grad.norm())
+        result.history.append(float(loss))
+        result.grad_norm.append(gn)
+        if idx is None and gn < tol:
+            result.converged = True
+            break
+        opt.zero_grad(set_to_none=False)
+        theta.grad = grad.clone()
+        opt.step()
+        result.steps = k + 1
+        if callback is not None:
+            callback(k, theta.detach(), float(loss))
+    _, exp_c, emp = evaluate(None)
+    result.weights = theta.detach().clone()
+    result.expected_counts = exp_c
+    result.empirical_counts = emp
+    return result
+
+
+def _fit_linear_grouped(
+    features,
+    demo_path,
+    start,
+    horizon,
+    valid,
+    demo_length,
+    moves,
+    steps,
+    lr,
+    optimizer,
+    l2,
+    init,
+    tol,
+    scene_index,
+    callback,
+) -> LinearMaxEntResult:
+    """:func:`fit_linear_maxent` with demos grouped by scene (one solve per scene and update)."""
+    if (
+        not isinstance(features, torch.Tensor)
+        or features.ndim != 4
+        or features.dtype
+        not in (
+            torch.float32,
+            torch.float64,
+        )
+    ):
+        got = tuple(features.shape) if isinstance(features, torch.Tensor) else type(features).__name__
+        raise ValueError(f"features must be a float tensor [S, F, H, W], got {got}")
+    S, F, H, W = features.shape
+    T = check_horizon(horizon)
+    vmask = check_valid(valid, (S, H, W))
+    st = check_start(start, S, H, W, vmask, features.device)
+    si = torch.as_tensor(scene_index, device=features.device)
+    if si.ndim != 1 or si.is_floating_point() or si.numel() < 1:
+        raise ValueError(f"scene_index must be a 1-D integer tensor [N], got {tuple(si.shape)}")
+    si = si.long()
+    if bool((si < 0).any()) or bool((si >= S).any()):
+        raise ValueError(f"scene_index must lie in [0, {S}), got values in [{int(si.min())}, {int(si.max())}]")
+    N = si.numel()
+    demo = prepare_demo(
+        demo_path,
+        start=st[si],
+        horizon=T,
+        shape=(N, H, W),
+        valid=None if vmask is None else vmask[si],
+        demo_length=demo_length,
+        moves=moves,
+        dtype=features.dtype,
+    )
+    weight = torch.bincount(si, minlength=S).to(features.dtype) / N  # [S] share of demos per scene
+    emp_counts = torch.zeros((S, H, W), dtype=features.dtype, device=features.device)
+    emp_counts.index_add_(0, si, demo.counts)
+    emp = feature_counts(features, emp_counts).sum(0) / N  # [F]
+    demo_reward_counts = emp_counts  # sum of demo counts per scene
+    theta = torch.zeros(F, dtype=features.dtype) if init is None else init.detach().clone().to(features.dtype)
+    if theta.shape != (F,):
+        raise ValueError(f"init must have shape [{F}], got {tuple(theta.shape)}")
+    theta = nn.Parameter(theta.to(features.device))
+    opt = torch.optim.Adam([theta], lr=lr) if optimizer == "adam" else torch.optim.SGD([theta], lr=lr)
+    result = LinearMaxEntResult(weights=theta.detach())
+
+    def evaluate():
+        with torch.no_grad():
+            r = torch.einsum("bfhw,f->bhw", features, theta)
+            res = soft_value_iteration(r, horizon=T, valid=vmask, moves=moves, start=st)
+            svf = state_visitation(res).svf
+            exp_c = (feature_counts(features, svf) * weight[:, None]).sum(0)
+            dr = torch.where(demo_reward_counts > 0, r * demo_reward_counts, 0.0).sum()
+            loss = ((res.log_z * weight).sum() - dr / N).item()
+        return loss, exp_c
+
+    for k in range(steps):
+        loss, exp_c = evaluate()
+        grad = exp_c - emp + l2 * theta.detach()
+        gn = float(grad.norm())
+        result.history.append(loss)
+        result.grad_norm.append(gn)
+        if gn < tol:
+            result.converged = True
+            break
+        opt.zero_grad(set_to_none=False)
+        theta.grad = grad.clone()
+        opt.step()
+        result.steps = k + 1
+        if callback is not None:
+            callback(k, theta.detach(), loss)
+    _, exp_c = evaluate()
+    result.weights = theta.detach().clone()
+    result.expected_counts = exp_c
+    result.empirical_counts = emp
+    return result
+
+
+def fit_deep_maxent(
+    model: nn.Module,
+    *,
+    features: torch.Tensor,
+    demo_path: torch.Tensor,
+    start: torch.Tensor,
+    horizon: int,
+    valid: torch.Tensor | None = None,
+    demo_length: torch.Tensor | None = None,
+    moves: Sequence[Sequence[int]] | torch.Tensor = MOVES_8,
+    epochs: int = 20,
+    batch_size: int = 32,
+    lr: float = 1e-2,
+    weight_decay: float = 0.0,
+    generator: torch.Generator | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    callback: Callable[[int, float], None] | None = None,
+) -> DeepMaxEntResult:
+    """Deep MaxEnt IRL: any module mapping features ``[b, F, H, W]`` to a reward ``[b, H, W]``.
+
+    Each epoch shuffles the demos with ``generator`` and takes one Adam step per mini-batch on the mean
+    :func:`fim_irl.maxent_irl_loss` (analytic gradient ``SVF - demo counts`` back-propagated into the module).
+    Runs are deterministic for a given generator seed and model initialisation (seed torch before building
+    the model).
+
+    Args:
+        model: ``nn.Module``; its output ``[b, H, W]`` or ``[b, 1, H, W]`` is the reward.
+        features: ``[N, F, H, W]`` float features.
+        demo_path: ``[N, Ld, 2]`` demo cells.
+        start: ``[N, 2]`` long start cells.
+        horizon: ``T >= 1``.
+        valid: Optional ``[N, H, W]`` bool mask.
+        demo_length: Optional ``[N]`` demo lengths.
+        moves: Move set.
+        epochs: Passes over the demos.
+        batch_size: Demos per step.
+        lr: Adam learning rate (ignored when ``optimizer`` is given).
+        weight_decay: Adam weight decay.
+        generator: ``torch.Generator`` for shuffling.
+        optimizer: Optional optimizer over ``model.parameters()``.
+        callback: Called as ``callback(epoch, mean_loss)`` after each epoch.
+
+    Returns:
+        :class:`DeepMaxEntResult`.
+
+    Raises:
+        ValueError: On bad inputs or a model output of the wrong shape.
+    """
+    N, F, H, W, T, vmask, st, demo = _check_common(features, demo_path, start, horizon, valid, demo_length, moves)
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+    opt = optimizer or torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
+    result = DeepMaxEntResult(model=model)
+    for epoch in range(epochs):
+        perm = torch.randperm(N, generator=generator).to(features.device)
+        total, count = 0.0, 0
+        for b0 in range(0, N, batch_size):
+            idx = perm[b0 : b0 + batch_size]
+            r = model(features[idx])
+            if r.ndim == 4 and r.shape[1] == 1:
+                r = r[:, 0]
+            if tuple(r.shape) != (len(idx), H, W):
+                raise ValueError(f"model must map [b, F, H, W] to a reward [b, H, W], got {tuple(r.shape)}")
+            loss = maxent_irl_loss(
+                r,
+                demo_path=demo.cells[idx],
+                start=st[idx],
+                horizon=T,
+                valid=None if vmask is None else vmask[idx],
+                moves=moves,
+            )
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            lv = float(loss.detach())
+            result.step_losses.append(lv)
+            total += lv * len(idx)
+            count += len(idx)
+        result.history.append(total / count)
+        if callback is not None:
+            callback(epoch, result.history[-1])
+    return result
