@@ -1,0 +1,103 @@
+"""Agent encoder: a LaneGCN-style multi-scale residual 1-D CNN over each agent's history, one token per agent."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fim_predictor.model.config import EncoderConfig
+
+AGENT_INPUT_CHANNELS = 9  # x, y, cos h, sin h, vx, vy, dx, dy, observed
+
+
+def _norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(1, channels)
+
+
+class ResBlock1d(nn.Module):
+    """Two 3-tap convolutions with GroupNorm and a (strided, projected) residual (LaneGCN ``Res1d``).
+
+    Args:
+        in_channels: Input channels.
+        out_channels: Output channels.
+        stride: Time stride of the first convolution.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv1d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False)
+        self.norm1 = _norm(out_channels)
+        self.conv2 = nn.Conv1d(out_channels, out_channels, 3, padding=1, bias=False)
+        self.norm2 = _norm(out_channels)
+        self.skip: nn.Module = nn.Identity()
+        if stride != 1 or in_channels != out_channels:
+            self.skip = nn.Sequential(
+                nn.Conv1d(in_channels, out_channels, 1, stride=stride, bias=False), _norm(out_channels)
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``[N, C_in, T] -> [N, C_out, ceil(T / stride)]``."""
+        y = F.relu(self.norm1(self.conv1(x)))  # [N, C_out, T']
+        y = self.norm2(self.conv2(y))  # [N, C_out, T']
+        return F.relu(y + self.skip(x))  # [N, C_out, T']
+
+
+class AgentEncoder(nn.Module):
+    """Multi-scale residual 1-D CNN with a top-down (FPN-like) fusion; the token is the last time step.
+
+    Input per agent and step: the 6 sample features (target frame), the displacement from the previous step
+    (0 where either step is unobserved) and the observed flag. Scale ``s`` has ``C / 2^(S-1-s)`` channels and
+    time stride 2 (except the first). The coarser levels are projected to ``C`` with 1x1 convs, upsampled and
+    summed into the finer ones; a residual block then reads the current (last) step. An agent-type embedding is
+    added.
+
+    Args:
+        config: Encoder settings.
+        hidden: ``C``.
+    """
+
+    def __init__(self, config: EncoderConfig, hidden: int) -> None:
+        super().__init__()
+        scales = config.agent_scales
+        widths = [max(8, hidden // 2 ** (scales - 1 - s)) for s in range(scales)]
+        self.groups = nn.ModuleList()
+        in_ch = AGENT_INPUT_CHANNELS
+        for s, width in enumerate(widths):
+            blocks = [ResBlock1d(in_ch, width, stride=1 if s == 0 else 2)]
+            blocks += [ResBlock1d(width, width) for _ in range(config.agent_blocks - 1)]
+            self.groups.append(nn.Sequential(*blocks))
+            in_ch = width
+        self.lateral = nn.ModuleList(nn.Sequential(nn.Conv1d(w, hidden, 1, bias=False), _norm(hidden)) for w in widths)
+        self.output = ResBlock1d(hidden, hidden)
+        self.type_embedding = nn.Embedding(config.num_agent_types, hidden)
+
+    def forward(self, features: torch.Tensor, mask: torch.Tensor, types: torch.Tensor) -> torch.Tensor:
+        """Encode agents.
+
+        Args:
+            features: ``[B, Na, Th, 6]`` (x, y, cos h, sin h, vx, vy), target frame.
+            mask: ``[B, Na, Th]`` bool observed steps.
+            types: ``[B, Na]`` long agent types.
+
+        Returns:
+            ``[B, Na, C]`` agent tokens (padding agents get tokens too; the caller masks them).
+        """
+        b, na, th, _ = features.shape
+        m = mask.to(features.dtype)[..., None]  # [B, Na, Th, 1]
+        x = features * m  # [B, Na, Th, 6]
+        pos = x[..., :2]  # [B, Na, Th, 2]
+        both = m[..., 1:, :] * m[..., :-1, :]  # [B, Na, Th-1, 1]
+        disp = torch.cat([torch.zeros_like(pos[..., :1, :]), (pos[..., 1:, :] - pos[..., :-1, :]) * both], dim=2)
+        inp = torch.cat([x, disp, m], dim=-1)  # [B, Na, Th, 9]
+        y = inp.reshape(b * na, th, AGENT_INPUT_CHANNELS).transpose(1, 2)  # [B*Na, 9, Th]
+        levels = []
+        for group in self.groups:
+            y = group(y)  # [B*Na, C_s, T_s]
+            levels.append(y)
+        out = self.lateral[-1](levels[-1])  # [B*Na, C, T_last]
+        for s in range(len(levels) - 2, -1, -1):
+            out = F.interpolate(out, size=levels[s].shape[-1], mode="linear", align_corners=False)  # [B*Na, C, T_s]
+            out = out + self.lateral[s](levels[s])  # [B*Na, C, T_s]
+        out = self.output(out)[:, :, -1]  # [B*Na, C]
+        return out.view(b, na, -1) + self.type_embedding(types.clamp(0, self.type_embedding.num_embeddings - 1))

@@ -1,0 +1,447 @@
+"""Configuration of the FiM network: one dataclass per component, nested in :class:`FiMConfig`.
+
+The FiM paper does not publish its grid, horizon, number of rollouts, loss weights, hidden size or U-Net shape;
+the defaults below are our documented choices (see each field). Derived fields (``init=False``) are filled in
+``__post_init__`` from the others and must not be set by hand.
+
+Model / data interplay. The model never rasterises anything itself: the demonstration path, the occupancy
+targets and the futures come with the :class:`~fim_predictor.data.dataset.Batch`, made by
+:func:`fim_env.sample.build_sample` from a :class:`~fim_env.sample.SampleConfig`. :meth:`FiMConfig.sample_config`
+returns the sample settings that match a model (grid, planning horizon, history/future lengths, occupancy frames
+and ``demo_future_steps`` for the GRT supervision horizon), and :meth:`FiMConfig.validate_batch` checks a batch
+against the model and raises :class:`ValueError` naming the first mismatch. GRT-S/M/L only change
+``demo_future_steps`` (``1x / 1.5x / 2x`` the prediction horizon, taken from the long future where the source has
+it; past the scene's end the long future is masked, so the demo is then as long as the data allows).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Literal
+
+from fim_env.grid import GridSpec
+from fim_env.sample import SampleConfig
+
+if TYPE_CHECKING:
+    from fim_predictor.data.dataset import Batch
+
+GRT_FACTORS: dict[str, float] = {"S": 1.0, "M": 1.5, "L": 2.0}
+Reasoner = Literal["none", "cross_attention", "qirl"]
+Head = Literal["mlp", "mamba", "bimamba"]
+
+
+@dataclass
+class EncoderConfig:
+    """Agent, map and context encoders.
+
+    Attributes:
+        agent_scales: Scales of the LaneGCN-style 1-D CNN (time strides 1, 2, 2, ...); 3 as in LaneGCN/SIMPL.
+        agent_blocks: Residual blocks per scale (LaneGCN: 2).
+        map_layers: PointNet stages (shared MLP + max-pool, the pooled feature concatenated back); 2.
+        context_layers: Self-attention layers over agent + lane tokens (SIMPL uses 4; 3 keeps CPU cost down).
+        num_heads: Attention heads of every attention block in the model.
+        rpe_hidden: Hidden width of the relative-pose MLP that turns each token pair's relative pose into one
+            attention bias per head and layer (a bias, not added keys/values, so memory is ``O(N^2 * heads)``).
+        rpe_distance_scale: Metres that normalise relative distances in the relative pose features.
+        dropout: Dropout of attention and feed-forward blocks.
+        num_agent_types: Size of the agent-type embedding (``fim_env.scenes.AgentType``).
+        num_lane_types: Size of the lane-type embedding (``fim_env.sample.LANE_TYPES``).
+    """
+
+    agent_scales: int = 3
+    agent_blocks: int = 2
+    map_layers: int = 2
+    context_layers: int = 3
+    num_heads: int = 4
+    rpe_hidden: int = 16
+    rpe_distance_scale: float = 50.0
+    dropout: float = 0.1
+    num_agent_types: int = 10
+    num_lane_types: int = 4
+
+    def __post_init__(self) -> None:
+        if min(self.agent_scales, self.agent_blocks, self.map_layers, self.num_heads) < 1:
+            raise ValueError("agent_scales, agent_blocks, map_layers and num_heads must be >= 1")
+        if self.context_layers < 0:
+            raise ValueError("context_layers must be >= 0")
+
+
+@dataclass
+class GridConfig:
+    """The planning grid; must equal the data's :class:`fim_env.grid.GridSpec` and ``plan_horizon``.
+
+    Attributes:
+        height: ``H``, cells along +x (forward).
+        width: ``W``, cells along +y (left).
+        resolution: ``d``, metres per cell.
+        agent_cell: ``(i0, j0)``; ``None`` = ``(H // 4, W // 2)`` like ``GridSpec``.
+        plan_horizon: ``H_plan``, moves of the demonstration path and of every GRT.
+        layers: Cross-attention layers of the grid queries over the context tokens.
+        distance_bias: Add a learned, per-head ``-w_h * distance(cell centre, token)`` attention bias so a cell
+            attends mostly to what is near it (cheap locality prior).
+        num_cells: Derived, ``H * W``.
+    """
+
+    height: int = 32
+    width: int = 32
+    resolution: float = 2.0
+    agent_cell: tuple[int, int] | None = None
+    plan_horizon: int = 30
+    layers: int = 1
+    distance_bias: bool = True
+    num_cells: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        spec = GridSpec(height=self.height, width=self.width, resolution=self.resolution, agent_cell=self.agent_cell)
+        self.agent_cell = spec.agent_cell
+        if self.plan_horizon < 1:
+            raise ValueError(f"plan_horizon must be >= 1, got {self.plan_horizon}")
+        if self.layers < 1:
+            raise ValueError("grid layers must be >= 1")
+        self.num_cells = self.height * self.width
+
+    @property
+    def spec(self) -> GridSpec:
+        """The matching :class:`fim_env.grid.GridSpec`."""
+        return GridSpec(height=self.height, width=self.width, resolution=self.resolution, agent_cell=self.agent_cell)
+
+
+@dataclass
+class QIRLConfig:
+    """The QIRL head (reward map, MaxEnt IRL, GRT rollouts).
+
+    Attributes:
+        num_rollouts_train: ``L`` GRTs per scene in training (P2T: 200; 64 keeps CPU training affordable and is
+            still >> K).
+        num_rollouts_eval: ``L`` GRTs per scene in eval mode (P2T: 1000).
+        reward_layers: 1x1 convolutions of the reward head (the last maps to one channel).
+        eval_seed: Seed of the generator used in eval mode when the caller gives none (fixed, so evaluation is
+            reproducible).
+        normalize_irl: Divide the per-scene MaxEnt NLL by ``H_plan + 1`` (a per-cell NLL, comparable across
+            horizons and on the scale of the other losses).
+        horizon: Derived, ``= grid.plan_horizon``.
+    """
+
+    num_rollouts_train: int = 64
+    num_rollouts_eval: int = 256
+    reward_layers: int = 3
+    eval_seed: int = 0
+    normalize_irl: bool = True
+    horizon: int = field(init=False, default=0)
+
+    def __post_init__(self) -> None:
+        if self.num_rollouts_train < 1 or self.num_rollouts_eval < 1:
+            raise ValueError("num_rollouts_train and num_rollouts_eval must be >= 1")
+        if self.reward_layers < 1:
+            raise ValueError("reward_layers must be >= 1")
+
+
+@dataclass
+class OGMConfig:
+    """The occupancy (OGM) head: a small U-Net over (grid tokens, reward map).
+
+    Attributes:
+        base_channels: Channels of the U-Net's first level (doubling per level).
+        levels: Down-sampling levels (stride 2 each).
+        detach_reward: Feed the reward map detached (the OGM loss then does not shape the reward).
+        steps: Derived, ``T_ogm`` = ``FiMConfig.ogm_steps``.
+    """
+
+    base_channels: int = 32
+    levels: int = 2
+    detach_reward: bool = False
+    steps: int = field(init=False, default=0)
+
+    def __post_init__(self) -> None:
+        if self.base_channels < 1 or self.levels < 1:
+            raise ValueError("base_channels and levels must be >= 1")
+
+
+@dataclass
+class DecoderConfig:
+    """Proposal decoder, clustering, refinement and the mode decoder.
+
+    Attributes:
+        num_modes: ``K`` trajectories out (6 for Argoverse and highway; 10 for nuScenes, whose metrics use the
+            top 5 and 10).
+        num_proposal_queries: ``L`` learnable proposal queries used when the reasoner is not ``qirl`` (with
+            ``qirl`` there is one proposal per GRT and ``L`` is the number of rollouts). ``None`` = the number of
+            training rollouts.
+        head: Mode decoder: ``"bimamba"`` (two CLS tokens, forward + backward scans), ``"mamba"`` (one CLS at
+            the end, forward scan) or ``"mlp"``.
+        mamba_layers: Mamba depth (the paper: 4 best, 2 and 8 worse).
+        mamba_state: Mamba ``d_state``.
+        mode_self_attention: Self-attention over the K mode tokens.
+        refinement: Refine the K proposals (trajectory queries + mode decoder + offsets); off: ``Y = proposals``.
+        refine_layers: DETR-like cross-attention layers of the trajectory queries over the context.
+        proposal_context_attention: Proposal queries also cross-attend to the context tokens (always on for
+            ``reasoner="none"``, where it is their only input).
+        kmeans_iterations: Lloyd iterations of the clustering (fixed, deterministic).
+        future_steps: Derived, ``Tf`` = ``FiMConfig.future_steps``.
+    """
+
+    num_modes: int = 6
+    num_proposal_queries: int | None = None
+    head: Head = "bimamba"
+    mamba_layers: int = 4
+    mamba_state: int = 16
+    mode_self_attention: bool = True
+    refinement: bool = True
+    refine_layers: int = 1
+    proposal_context_attention: bool = True
+    kmeans_iterations: int = 10
+    future_steps: int = field(init=False, default=0)
+
+    def __post_init__(self) -> None:
+        if self.num_modes < 1:
+            raise ValueError(f"num_modes must be >= 1, got {self.num_modes}")
+        if self.head not in ("mlp", "mamba", "bimamba"):
+            raise ValueError(f"head must be 'mlp', 'mamba' or 'bimamba', got {self.head!r}")
+        if self.mamba_layers < 1 or self.mamba_state < 1:
+            raise ValueError("mamba_layers and mamba_state must be >= 1")
+        if self.num_proposal_queries is not None and self.num_proposal_queries < 1:
+            raise ValueError("num_proposal_queries must be >= 1")
+        if self.kmeans_iterations < 0 or self.refine_layers < 0:
+            raise ValueError("kmeans_iterations and refine_layers must be >= 0")
+
+
+@dataclass
+class LossConfig:
+    """Loss weights and conventions: ``L = L_IRL + a L_OGM + b L_REG + c L_CLS``.
+
+    Attributes:
+        ogm_weight: ``a`` (1.0).
+        reg_weight: ``b`` (1.0, LaneGCN; applied to proposal and refined regression each).
+        cls_weight: ``c`` (1.0, LaneGCN).
+        winner: Winner-takes-all rule: ``"fde"`` (smallest endpoint error at the last valid step, LaneGCN; agrees
+            with the minFDE-based metrics) or ``"ade"`` (smallest mean error over valid steps, QCNet).
+        huber_beta: SmoothL1 ``beta`` in metres.
+        cls_threshold: Max-margin only where the winner's endpoint error is below this (2.0 m).
+        cls_min_gap: ... over modes whose endpoint error exceeds the winner's by more than this (0.2 m).
+        cls_margin: Margin on the scores (0.2).
+        cls_on: Scores the margin applies to: ``"probabilities"`` (softmax, SIMPL) or ``"logits"`` (LaneGCN).
+        focal_alpha: Focal loss ``alpha`` (0.25).
+        focal_gamma: Focal loss ``gamma`` (2.0).
+        focal_normalization: ``"positives"`` (sum / number of occupied cells, RetinaNet) or ``"mean"``
+            (torchvision's mean over all cells; tiny on sparse maps).
+    """
+
+    ogm_weight: float = 1.0
+    reg_weight: float = 1.0
+    cls_weight: float = 1.0
+    winner: Literal["fde", "ade"] = "fde"
+    huber_beta: float = 1.0
+    cls_threshold: float = 2.0
+    cls_min_gap: float = 0.2
+    cls_margin: float = 0.2
+    cls_on: Literal["probabilities", "logits"] = "probabilities"
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    focal_normalization: Literal["positives", "mean"] = "positives"
+
+    def __post_init__(self) -> None:
+        if self.winner not in ("fde", "ade"):
+            raise ValueError(f"winner must be 'fde' or 'ade', got {self.winner!r}")
+        if self.cls_on not in ("probabilities", "logits"):
+            raise ValueError(f"cls_on must be 'probabilities' or 'logits', got {self.cls_on!r}")
+        if self.focal_normalization not in ("positives", "mean"):
+            raise ValueError(f"focal_normalization must be 'positives' or 'mean', got {self.focal_normalization!r}")
+        if min(self.ogm_weight, self.reg_weight, self.cls_weight) < 0:
+            raise ValueError("loss weights must be >= 0")
+
+
+@dataclass
+class FiMConfig:
+    """The whole FiM network.
+
+    Attributes:
+        hidden_size: ``C``, width of every token (128; 32 in tests).
+        history_steps: ``Th`` of the data (the agent CNN accepts any length; checked against batches).
+        future_steps: ``Tf``, predicted steps.
+        ogm_steps: ``T_ogm``, occupancy frames of the OGM head.
+        reasoner: ``"qirl"`` (reward map + MaxEnt IRL + GRTs), ``"cross_attention"`` (C.A. ablation: learnable
+            reasoning queries cross-attend to the grid tokens, no IRL) or ``"none"`` (Vanilla: no reasoning).
+        use_ogm: Occupancy head and its loss.
+        grt_horizon: GRT supervision horizon ``"S"`` / ``"M"`` / ``"L"`` (demo from 1x / 1.5x / 2x ``Tf``).
+        data_preset: Name of the :mod:`fim_predictor.data.presets` entry whose non-model settings (agents, lanes,
+            radii, occupancy stride) :meth:`sample_config` starts from.
+        encoder, grid, qirl, ogm, decoder, loss: Component configs.
+        demo_future_steps: Derived, future steps the demo path is rasterised from.
+        long_future_steps: Derived, future steps the data must keep (``>= demo_future_steps``).
+    """
+
+    hidden_size: int = 128
+    history_steps: int = 20
+    future_steps: int = 30
+    ogm_steps: int = 6
+    reasoner: Reasoner = "qirl"
+    use_ogm: bool = True
+    grt_horizon: Literal["S", "M", "L"] = "S"
+    data_preset: str = "highway"
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+    qirl: QIRLConfig = field(default_factory=QIRLConfig)
+    ogm: OGMConfig = field(default_factory=OGMConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    demo_future_steps: int = field(init=False, default=0)
+    long_future_steps: int = field(init=False, default=0)
+
+    def __post_init__(self) -> None:
+        if self.hidden_size < 1 or self.hidden_size % self.encoder.num_heads:
+            raise ValueError(
+                f"hidden_size ({self.hidden_size}) must be a positive multiple of num_heads ({self.encoder.num_heads})"
+            )
+        if self.history_steps < 1 or self.future_steps < 1 or self.ogm_steps < 1:
+            raise ValueError("history_steps, future_steps and ogm_steps must be >= 1")
+        if self.reasoner not in ("none", "cross_attention", "qirl"):
+            raise ValueError(f"reasoner must be 'none', 'cross_attention' or 'qirl', got {self.reasoner!r}")
+        if self.grt_horizon not in GRT_FACTORS:
+            raise ValueError(f"grt_horizon must be one of {sorted(GRT_FACTORS)}, got {self.grt_horizon!r}")
+        # copies: the derived fields below must not leak into sub-configs shared with other FiMConfigs
+        self.qirl = dataclasses.replace(self.qirl)
+        self.ogm = dataclasses.replace(self.ogm)
+        self.decoder = dataclasses.replace(self.decoder)
+        self.demo_future_steps = round(GRT_FACTORS[self.grt_horizon] * self.future_steps)
+        self.long_future_steps = self.demo_future_steps
+        self.qirl.horizon = self.grid.plan_horizon
+        self.ogm.steps = self.ogm_steps
+        self.decoder.future_steps = self.future_steps
+        if self.decoder.num_proposal_queries is None:
+            self.decoder.num_proposal_queries = self.qirl.num_rollouts_train
+
+    @property
+    def uses_grid(self) -> bool:
+        """Whether grid tokens are built (a grid reasoner or the OGM head)."""
+        return self.reasoner != "none" or self.use_ogm
+
+    def num_proposals(self, training: bool) -> int:
+        """``L``, the proposals per scene (rollouts for ``qirl``, learnable queries otherwise)."""
+        if self.reasoner == "qirl":
+            return self.qirl.num_rollouts_train if training else self.qirl.num_rollouts_eval
+        assert self.decoder.num_proposal_queries is not None
+        return self.decoder.num_proposal_queries
+
+    def replace(self, **changes: object) -> FiMConfig:
+        """A copy with top-level fields changed (derived fields recomputed; sub-configs are copied)."""
+        kwargs = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
+        for name in ("encoder", "grid", "qirl", "ogm", "decoder", "loss"):
+            kwargs[name] = _copy_sub(kwargs[name])
+        kwargs.update(changes)
+        return FiMConfig(**kwargs)  # type: ignore[arg-type]
+
+    def sample_config(self, base: SampleConfig | None = None) -> SampleConfig:
+        """The :class:`SampleConfig` that makes batches for this model.
+
+        Args:
+            base: Settings for what the model does not fix (agents, lanes, radii, occupancy stride); default the
+                ``data_preset``.
+        """
+        if base is None:
+            from fim_predictor.data.presets import preset
+
+            base = preset(self.data_preset)
+        return dataclasses.replace(
+            base,
+            history_steps=self.history_steps,
+            future_steps=self.future_steps,
+            long_future_steps=max(self.long_future_steps, self.future_steps),
+            demo_future_steps=self.demo_future_steps,
+            grid=self.grid.spec,
+            plan_horizon=self.grid.plan_horizon,
+            ogm_steps=self.ogm_steps,
+        )
+
+    def validate_batch(self, batch: Batch) -> None:
+        """Check that a :class:`~fim_predictor.data.dataset.Batch` was made for this model.
+
+        Raises:
+            ValueError: Naming the first mismatch (history/future length, grid size, occupancy frames, a long
+                future shorter than the GRT horizon's demo, planning horizon, agent cell). Whether the demo was
+                rasterised from exactly ``demo_future_steps`` cannot be read from a batch; data made with
+                :meth:`sample_config` is.
+        """
+        h, w = self.grid.height, self.grid.width
+        th = batch.agent_features.shape[2]
+        if th != self.history_steps:
+            raise ValueError(
+                f"batch has {th} history steps (agent_features) but the model expects {self.history_steps}"
+            )
+        tf = batch.future.shape[1]
+        if tf != self.future_steps:
+            raise ValueError(
+                f"batch has {tf} future steps (future) but the model expects future_steps={self.future_steps}"
+            )
+        if self.uses_grid or self.reasoner == "qirl":
+            occ = tuple(batch.occupancy.shape[2:])
+            if occ != (h, w):
+                raise ValueError(
+                    f"batch grid is {occ} (occupancy) but the model grid is ({h}, {w}) (grid.height, width)"
+                )
+        if self.use_ogm and batch.occupancy.shape[1] != self.ogm_steps:
+            raise ValueError(
+                f"batch has {batch.occupancy.shape[1]} occupancy frames but the model expects "
+                f"ogm_steps={self.ogm_steps}"
+            )
+        if self.reasoner == "qirl":
+            tl = batch.long_future.shape[1]
+            if tl < self.demo_future_steps:
+                raise ValueError(
+                    f"batch keeps {tl} long-future steps but grt_horizon={self.grt_horizon!r} rasterises the demo "
+                    f"from {self.demo_future_steps}; build the data with FiMConfig.sample_config()"
+                )
+            n = batch.demo_path.shape[1]
+            if n != self.grid.plan_horizon + 1:
+                raise ValueError(
+                    f"batch demo_path has {n} cells but the model's plan_horizon={self.grid.plan_horizon} needs "
+                    f"{self.grid.plan_horizon + 1}"
+                )
+            start = batch.demo_path[:, 0]
+            cell = start.new_tensor(self.grid.agent_cell)
+            if not bool((start == cell).all()):
+                raise ValueError(
+                    f"batch demo paths start at {start[0].tolist()} but the model's grid.agent_cell is "
+                    f"{list(self.grid.agent_cell)} (agent cell mismatch)"
+                )
+
+
+def _copy_sub(config: object) -> object:
+    return dataclasses.replace(config, **{})  # type: ignore[type-var]
+
+
+def preset_config(name: str, **changes: object) -> FiMConfig:
+    """The model config matching a data preset (grid, horizons, occupancy frames), with optional changes.
+
+    Args:
+        name: ``"highway"``, ``"av2"`` or ``"nuscenes"`` (see :mod:`fim_predictor.data.presets`).
+        **changes: Top-level :class:`FiMConfig` fields to set (e.g. ``hidden_size=32``,
+            ``decoder=DecoderConfig(num_modes=5)``).
+
+    Raises:
+        ValueError: For an unknown preset.
+    """
+    from fim_predictor.data.presets import preset
+
+    data = preset(name)
+    assert data.grid is not None
+    grid = changes.pop("grid", None)
+    if grid is None:
+        grid = GridConfig(
+            height=data.grid.height,
+            width=data.grid.width,
+            resolution=data.grid.resolution,
+            agent_cell=data.grid.agent_cell,
+            plan_horizon=data.plan_horizon,
+        )
+    modes = {"nuscenes": 10}.get(name, 6)  # nuScenes reports K = 5 and 10: predict 10, rank the top 5
+    decoder = changes.pop("decoder", None) or DecoderConfig(num_modes=modes)
+    return FiMConfig(
+        history_steps=data.history_steps,
+        future_steps=data.future_steps,
+        ogm_steps=data.ogm_steps,
+        data_preset=name,
+        grid=grid,  # type: ignore[arg-type]
+        decoder=decoder,  # type: ignore[arg-type]
+        **changes,  # type: ignore[arg-type]
+    )

@@ -1,0 +1,238 @@
+"""The FiM network, composed.
+
+The FiM network: encoders -> grid queries -> reasoner (QIRL / C.A. / none) -> proposals -> K-means ->
+refinement + (Bi-)Mamba mode decoder, with the auxiliary occupancy head.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from torch import nn
+
+from fim_predictor.losses.total import FiMLoss, fim_loss
+from fim_predictor.model.agent_encoder import AgentEncoder
+from fim_predictor.model.clustering import kmeans
+from fim_predictor.model.config import FiMConfig
+from fim_predictor.model.context_encoder import Context, ContextEncoder, agent_poses, lane_poses
+from fim_predictor.model.cross_attention_reasoner import CrossAttentionReasoner
+from fim_predictor.model.grid_queries import GridQueries
+from fim_predictor.model.map_encoder import MapEncoder
+from fim_predictor.model.mode_decoder import ModeDecoder, ScoreHead
+from fim_predictor.model.occupancy_head import OccupancyHead
+from fim_predictor.model.output import FiMOutput
+from fim_predictor.model.proposal_decoder import ProposalDecoder
+from fim_predictor.model.qirl_head import QIRLHead, Reasoning
+from fim_predictor.model.refinement import TrajectoryQueries
+
+if TYPE_CHECKING:
+    from fim_predictor.data.dataset import Batch
+
+
+def check_batch(batch: Batch, config: FiMConfig) -> None:
+    """Reject batches the model cannot use, with a clear message.
+
+    Raises:
+        ValueError: If any float tensor of the batch holds NaN/inf (naming the field), a tensor has too few
+            dimensions, or the batch does not match the config (see :meth:`FiMConfig.validate_batch`).
+    """
+    for f in fields(batch):  # type: ignore[arg-type]
+        value = getattr(batch, f.name)
+        if isinstance(value, torch.Tensor) and value.is_floating_point():
+            if not bool(torch.isfinite(value).all()):
+                raise ValueError(f"batch.{f.name} holds NaN or inf values")
+    if batch.agent_features.ndim != 4 or batch.agent_features.shape[-1] != 6:
+        raise ValueError(f"batch.agent_features must be [B, Na, Th, 6], got {tuple(batch.agent_features.shape)}")
+    if batch.lane_features.ndim != 4 or batch.lane_features.shape[-1] != 4:
+        raise ValueError(f"batch.lane_features must be [B, Nm, Ns, 4], got {tuple(batch.lane_features.shape)}")
+    if not bool(batch.agent_mask[:, 0, -1].all()):
+        raise ValueError("batch.agent_mask: agent 0 (the target) must be observed at the current (last) step")
+    config.validate_batch(batch)
+
+
+class FiMModel(nn.Module):
+    """The FiM network ("Foresight in Motion"), every ablation switch in :class:`FiMConfig`.
+
+    Usage::
+
+        model = FiMModel(preset_config("av2"))
+        out = model(batch, generator=torch.Generator().manual_seed(step))
+        losses = model.loss(batch, out)
+        losses.total.backward()
+
+    Randomness: the GRT rollouts (``reasoner="qirl"``) draw from ``generator``; in training mode without one
+    they use torch's global generator (so ``torch.manual_seed`` fixes them), in eval mode without one a
+    generator seeded with ``qirl.eval_seed`` on the model's device (so evaluation is reproducible).
+
+    Args:
+        config: The model config.
+    """
+
+    def __init__(self, config: FiMConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config.hidden_size
+        enc, dec = config.encoder, config.decoder
+        self.agent_encoder = AgentEncoder(enc, c)
+        self.map_encoder = MapEncoder(enc, c)
+        self.context_encoder = ContextEncoder(enc, c)
+        self.grid_queries = GridQueries(config.grid, enc, c) if config.uses_grid else None
+        self.qirl = QIRLHead(config.qirl, config.grid, c) if config.reasoner == "qirl" else None
+        self.cross_attention = None
+        if config.reasoner == "cross_attention":
+            assert dec.num_proposal_queries is not None
+            self.cross_attention = CrossAttentionReasoner(dec.num_proposal_queries, enc, c)
+        steps = {"qirl": config.grid.plan_horizon + 1, "cross_attention": 1, "none": 0}[config.reasoner]
+        self.proposal_decoder = ProposalDecoder(
+            dec,
+            enc,
+            c,
+            reasoning_steps=steps,
+            num_queries=dec.num_proposal_queries or 1,
+            has_positions=config.reasoner == "qirl",
+        )
+        self.occupancy_head = OccupancyHead(config.ogm, c) if config.use_ogm else None
+        self.trajectory_queries = TrajectoryQueries(dec, enc, c) if dec.refinement else None
+        self.mode_decoder = ModeDecoder(dec, enc, c) if dec.refinement else None
+        self.proposal_score_head = None if dec.refinement else ScoreHead(c)
+
+    # ------------------------------------------------------------------------------------------------ parts
+    def encode(self, batch: Batch) -> Context:
+        """Context tokens of a (checked) batch."""
+        agent_valid = batch.agent_mask.any(dim=-1)  # [B, Na]
+        agents = self.agent_encoder(batch.agent_features, batch.agent_mask, batch.agent_types)  # [B, Na, C]
+        lanes = self.map_encoder(batch.lane_features, batch.lane_types, batch.lane_intersection)  # [B, Nm, C]
+        nm = batch.lane_features.shape[1]
+        lane_valid = torch.arange(nm, device=lanes.device)[None] < batch.lane_count[:, None]  # [B, Nm]
+        return self.context_encoder(
+            agents,
+            agent_valid,
+            agent_poses(batch.agent_features, batch.agent_mask),
+            lanes,
+            lane_valid,
+            lane_poses(batch.lane_features),
+        )
+
+    def _generator(self, generator: torch.Generator | None, device: torch.device) -> torch.Generator | None:
+        if generator is not None or self.training:
+            return generator
+        return torch.Generator(device=device).manual_seed(self.config.qirl.eval_seed)
+
+    # ---------------------------------------------------------------------------------------------- forward
+    def forward(self, batch: Batch, *, generator: torch.Generator | None = None) -> FiMOutput:
+        """Predict K trajectories with probabilities.
+
+        Args:
+            batch: A :class:`~fim_predictor.data.dataset.Batch` made with :meth:`FiMConfig.sample_config`.
+            generator: Seeds the GRT rollouts (see the class docstring).
+
+        Returns:
+            :class:`FiMOutput`.
+
+        Raises:
+            ValueError: On NaN/inf inputs or a batch that does not match the config.
+        """
+        cfg = self.config
+        check_batch(batch, cfg)
+        context = self.encode(batch)  # tokens [B, N, C]
+        grid_tokens = self.grid_queries(context) if self.grid_queries is not None else None  # [B, H*W, C]
+        num = cfg.num_proposals(self.training)
+        reasoning: Reasoning | None = None
+        if self.qirl is not None:
+            reasoning = self.qirl(
+                grid_tokens,
+                num_rollouts=num,
+                generator=self._generator(generator, grid_tokens.device),
+                demo_path=batch.demo_path,
+                demo_length=batch.demo_length,
+            )
+        elif self.cross_attention is not None:
+            reasoning = self.cross_attention(grid_tokens)
+        proposals = self.proposal_decoder(context, reasoning)  # trajectories [B, L, Tf, 2], features [B, L, C]
+        all_props = proposals.trajectories  # [B, L, Tf, 2]
+        b, n, tf, _ = all_props.shape
+        clusters = kmeans(
+            all_props.reshape(b, n, tf * 2), cfg.decoder.num_modes, iterations=cfg.decoder.kmeans_iterations
+        )
+        k = cfg.decoder.num_modes
+        centres = clusters.means.view(b, k, tf, 2)  # [B, K, Tf, 2]
+        features = clusters.average(proposals.features)  # [B, K, C]
+        fraction = clusters.sizes.to(centres.dtype) / n  # [B, K]
+        if self.mode_decoder is not None:
+            queries = self.trajectory_queries(centres, features, context)  # [B, K, Tf, C]
+            modes = self.mode_decoder(queries, fraction)  # offsets [B, K, Tf, 2], logits [B, K]
+            trajectories = centres.detach() + modes.offsets  # [B, K, Tf, 2]
+            logits = modes.logits  # [B, K]
+        else:
+            trajectories = centres  # [B, K, Tf, 2]
+            logits = self.proposal_score_head(features, fraction)  # [B, K]
+        occupancy = None
+        if self.occupancy_head is not None:
+            reward = reasoning.reward if reasoning is not None else None
+            occupancy = self.occupancy_head(grid_tokens, reward, (cfg.grid.height, cfg.grid.width))  # [B, T_ogm, H, W]
+        return FiMOutput(
+            trajectories=trajectories,
+            probabilities=torch.softmax(logits, dim=-1),
+            logits=logits,
+            proposals=centres,
+            all_proposals=all_props,
+            cluster_sizes=clusters.sizes,
+            reward=None if reasoning is None else reasoning.reward,
+            grt_cells=None if reasoning is None else reasoning.cells,
+            grt_positions=None if reasoning is None else reasoning.positions,
+            occupancy_logits=occupancy,
+            irl_nll=None if reasoning is None else reasoning.irl_nll,
+        )
+
+    def loss(self, batch: Batch, output: FiMOutput) -> FiMLoss:
+        """The training objective of ``output`` (see :func:`fim_predictor.losses.fim_loss`)."""
+        return fim_loss(output, batch, self.config)
+
+    # ------------------------------------------------------------------------------------------ reward source
+    @torch.no_grad()
+    def reward_maps(self, batch: Batch) -> torch.Tensor:
+        """``[B, H, W]`` reward maps of a batch (encoders + grid queries + QIRL head only; no rollouts).
+
+        Raises:
+            ValueError: If the model has no QIRL head, or on a bad batch.
+        """
+        if self.qirl is None or self.grid_queries is None:
+            raise ValueError(f"reward maps need reasoner='qirl', this model has reasoner={self.config.reasoner!r}")
+        check_batch(batch, self.config)
+        return self.qirl.reward(self.grid_queries(self.encode(batch)))
+
+    def reward_map(self, scene: object, target: int) -> np.ndarray:
+        """The learned reward map of one agent of a scene.
+
+        The learned reward map of one agent of a scene, so a trained model is a reward source for
+        ``FiM-Grid-v0``.
+
+        Builds the sample with :func:`fim_env.sample.build_sample` and :meth:`FiMConfig.sample_config`, runs the
+        encoders and the QIRL head in eval mode (the training mode is restored afterwards).
+
+        Args:
+            scene: A :class:`fim_env.scenes.Scene`.
+            target: Agent index.
+
+        Returns:
+            ``[H, W]`` float32 reward (cell ``(i, j)`` as in :mod:`fim_env.grid`).
+
+        Raises:
+            ValueError: Without a QIRL head. ``FiMDataError`` from the sample builder for an unusable target.
+        """
+        from fim_env.sample import build_sample
+        from fim_predictor.data.dataset import collate_samples
+
+        sample = build_sample(scene, target, self.config.sample_config())
+        device = next(self.parameters()).device
+        batch = collate_samples([sample]).to(device)
+        was_training = self.training
+        self.eval()
+        try:
+            reward = self.reward_maps(batch)[0]  # [H, W]
+        finally:
+            self.train(was_training)
+        return reward.float().cpu().numpy()

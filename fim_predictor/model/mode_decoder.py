@@ -1,0 +1,121 @@
+"""Mode decoder: (Bi-)Mamba or MLP per mode, mode self-attention, offset and logit heads.
+
+Mode decoder: per mode a (Bi-)Mamba or MLP over the trajectory queries -> mode token; optional mode
+self-attention; heads for offsets and mode logits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from fim_predictor.model.attention import TransformerLayer, mlp
+from fim_predictor.model.config import DecoderConfig, EncoderConfig
+
+
+@dataclass
+class ModeOutput:
+    """Mode decoder output.
+
+    Attributes:
+        offsets: ``[B, K, Tf, 2]`` metres added to the (detached) proposals.
+        logits: ``[B, K]`` mode logits.
+    """
+
+    offsets: torch.Tensor
+    logits: torch.Tensor
+
+
+class ScoreHead(nn.Module):
+    """Mode logits from mode features and the cluster-size prior: ``MLP([feature, size / L]) -> [B, K]``.
+
+    Args:
+        hidden: ``C``.
+    """
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.net = mlp(hidden + 1, hidden, 1)
+
+    def forward(self, features: torch.Tensor, size_fraction: torch.Tensor) -> torch.Tensor:
+        """``[B, K, C]``, ``[B, K]`` -> ``[B, K]`` logits."""
+        return self.net(torch.cat([features, size_fraction[..., None].to(features.dtype)], dim=-1))[..., 0]
+
+
+class ModeDecoder(nn.Module):
+    """Turns trajectory queries ``Q_T [B, K, Tf, C]`` into offsets and logits.
+
+    Heads:
+        ``"bimamba"``: per mode, a bidirectional (Vision-Mamba style) Mamba over ``[CLS1, Q_T, CLS2]``; the
+        mode token is ``out[CLS1] + out[CLS2]``, the step tokens ``out[1:-1]``.
+        ``"mamba"``: a unidirectional Mamba over ``[Q_T, CLS]``; the mode token is the CLS output (it has seen
+        every step), the step tokens ``out[:-1]``.
+        ``"mlp"``: step tokens ``MLP(Q_T)``, mode token ``MLP(max over steps)``.
+
+    Then optional self-attention over the ``K`` mode tokens, ``dY = MLP(step token + mode token)`` and the
+    logits from :class:`ScoreHead`.
+
+    Args:
+        decoder: Decoder settings.
+        encoder: Encoder settings (heads, dropout for mode self-attention).
+        hidden: ``C``.
+    """
+
+    def __init__(self, decoder: DecoderConfig, encoder: EncoderConfig, hidden: int) -> None:
+        super().__init__()
+        self.head = decoder.head
+        if self.head in ("mamba", "bimamba"):
+            from fim_predictor.model.mamba import Mamba, MambaConfig
+
+            self.mamba = Mamba(
+                MambaConfig(
+                    d_model=hidden,
+                    n_layers=decoder.mamba_layers,
+                    d_state=decoder.mamba_state,
+                    bidirectional=self.head == "bimamba",
+                )
+            )
+            num_cls = 2 if self.head == "bimamba" else 1
+            self.cls = nn.Parameter(torch.empty(num_cls, hidden))  # [n_cls, C]
+            nn.init.trunc_normal_(self.cls, std=0.02)  # Vim's CLS initialisation
+        else:
+            self.step_mlp = mlp(hidden, hidden, hidden)
+            self.pool_mlp = mlp(hidden, hidden, hidden)
+        self.mode_attention = (
+            TransformerLayer(hidden, encoder.num_heads, encoder.dropout, cross=False)
+            if decoder.mode_self_attention
+            else None
+        )
+        self.offset_head = mlp(hidden, hidden, 2)
+        self.score_head = ScoreHead(hidden)
+
+    def forward(self, queries: torch.Tensor, size_fraction: torch.Tensor) -> ModeOutput:
+        """Decode modes.
+
+        Args:
+            queries: ``[B, K, Tf, C]`` trajectory queries.
+            size_fraction: ``[B, K]`` cluster sizes / L.
+
+        Returns:
+            :class:`ModeOutput`.
+        """
+        b, k, tf, c = queries.shape
+        x = queries.reshape(b * k, tf, c)  # [B*K, Tf, C]
+        if self.head == "bimamba":
+            cls = self.cls[None].expand(b * k, -1, -1)  # [B*K, 2, C]
+            out = self.mamba(torch.cat([cls[:, :1], x, cls[:, 1:]], dim=1))  # [B*K, Tf+2, C]
+            mode, steps = out[:, 0] + out[:, -1], out[:, 1:-1]  # [B*K, C], [B*K, Tf, C]
+        elif self.head == "mamba":
+            cls = self.cls[None].expand(b * k, -1, -1)  # [B*K, 1, C]
+            out = self.mamba(torch.cat([x, cls], dim=1))  # [B*K, Tf+1, C]
+            mode, steps = out[:, -1], out[:, :-1]  # [B*K, C], [B*K, Tf, C]
+        else:
+            steps = self.step_mlp(x)  # [B*K, Tf, C]
+            mode = self.pool_mlp(steps.amax(dim=1))  # [B*K, C]
+        mode = mode.view(b, k, c)  # [B, K, C]
+        if self.mode_attention is not None:
+            mode = self.mode_attention(mode)  # [B, K, C]
+        offsets = self.offset_head(steps.view(b, k, tf, c) + mode[:, :, None])  # [B, K, Tf, 2]
+        return ModeOutput(offsets=offsets, logits=self.score_head(mode, size_fraction))  # [B, K]

@@ -1,0 +1,57 @@
+"""Refinement: the K (detached) proposals re-encoded as trajectory queries that retrieve context (DETR-like)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from fim_predictor.model.attention import TransformerLayer, mlp
+from fim_predictor.model.config import DecoderConfig, EncoderConfig
+from fim_predictor.model.context_encoder import Context
+
+TRAJECTORY_SCALE = 10.0  # metres; proposal positions are divided by this before their MLP
+
+
+class TrajectoryQueries(nn.Module):
+    """Trajectory queries from the proposals, refined by cross-attention to the context.
+
+    Trajectory queries ``Q_T [B, K, Tf, C]`` = ``MLP(proposal position / 10 m) + step embedding + mode
+    feature``, then ``refine_layers`` pre-norm cross-attention layers over the context (all ``K * Tf`` queries
+    of a scene at once, keys carrying the context pose embedding).
+
+    Proposals are detached first (QCNet), so the refinement losses do not move the proposals through their
+    positions; they do reach the proposal decoder through the (cluster-averaged) mode features.
+
+    Args:
+        decoder: Decoder settings.
+        encoder: Encoder settings (heads, dropout).
+        hidden: ``C``.
+    """
+
+    def __init__(self, decoder: DecoderConfig, encoder: EncoderConfig, hidden: int) -> None:
+        super().__init__()
+        self.position_mlp = mlp(2, hidden, hidden)
+        self.step_embedding = nn.Parameter(torch.randn(decoder.future_steps, hidden) * 0.02)  # [Tf, C]
+        self.mode_mlp = mlp(hidden, hidden, hidden)
+        self.layers = nn.ModuleList(
+            TransformerLayer(hidden, encoder.num_heads, encoder.dropout) for _ in range(decoder.refine_layers)
+        )
+
+    def forward(self, proposals: torch.Tensor, mode_features: torch.Tensor, context: Context) -> torch.Tensor:
+        """Trajectory queries.
+
+        Args:
+            proposals: ``[B, K, Tf, 2]`` (detached here).
+            mode_features: ``[B, K, C]`` per-mode features from the proposal decoder.
+            context: Encoded scene.
+
+        Returns:
+            ``[B, K, Tf, C]``.
+        """
+        b, k, tf, _ = proposals.shape
+        q = self.position_mlp(proposals.detach() / TRAJECTORY_SCALE) + self.step_embedding  # [B, K, Tf, C]
+        q = q + self.mode_mlp(mode_features)[:, :, None]  # [B, K, Tf, C]
+        x = q.reshape(b, k * tf, -1)  # [B, K*Tf, C]
+        for layer in self.layers:
+            x = layer(x, context.tokens, key_valid=context.valid, memory_pos=context.pos_embedding)  # [B, K*Tf, C]
+        return x.view(b, k, tf, -1)  # [B, K, Tf, C]

@@ -1,0 +1,199 @@
+"""Shapes and behaviour of every FiM module on tiny inputs."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from test_model_support import needs_mamba, one_torch_thread, tiny_batch, tiny_config, tiny_decoder  # noqa: F401 (autouse fixture)
+
+from fim_predictor.model.agent_encoder import AgentEncoder
+from fim_predictor.model.clustering import farthest_point_seeds, kmeans
+from fim_predictor.model.config import GridConfig, OGMConfig
+from fim_predictor.model.context_encoder import ContextEncoder, agent_poses, lane_poses
+from fim_predictor.model.cross_attention_reasoner import CrossAttentionReasoner
+from fim_predictor.model.grid_queries import GridQueries
+from fim_predictor.model.map_encoder import MapEncoder
+from fim_predictor.model.mode_decoder import ModeDecoder
+from fim_predictor.model.occupancy_head import OccupancyHead
+from fim_predictor.model.proposal_decoder import ProposalDecoder
+from fim_predictor.model.qirl_head import QIRLHead, Reasoning
+from fim_predictor.model.refinement import TrajectoryQueries
+
+C = 32
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.manual_seed(0)
+    config = tiny_config()
+    batch = tiny_batch(config)
+    enc = config.encoder
+    agents = AgentEncoder(enc, C)(batch.agent_features, batch.agent_mask, batch.agent_types)
+    lanes = MapEncoder(enc, C)(batch.lane_features, batch.lane_types, batch.lane_intersection)
+    nm = batch.lane_features.shape[1]
+    lane_valid = torch.arange(nm)[None] < batch.lane_count[:, None]
+    context = ContextEncoder(enc, C)(
+        agents,
+        batch.agent_mask.any(-1),
+        agent_poses(batch.agent_features, batch.agent_mask),
+        lanes,
+        lane_valid,
+        lane_poses(batch.lane_features),
+    )
+    grid_tokens = GridQueries(config.grid, enc, C)(context)
+    return config, batch, agents, lanes, context, grid_tokens
+
+
+def test_encoder_shapes(setup) -> None:
+    config, batch, agents, lanes, context, grid_tokens = setup
+    b, na = batch.agent_types.shape
+    nm = batch.lane_types.shape[1]
+    assert agents.shape == (b, na, C)
+    assert lanes.shape == (b, nm, C)
+    assert context.tokens.shape == (b, na + nm, C)
+    assert context.valid.shape == (b, na + nm) and context.poses.shape == (b, na + nm, 3)
+    assert grid_tokens.shape == (b, 144, C)
+    assert torch.isfinite(grid_tokens).all()
+    # padding tokens are zeroed after the context encoder
+    assert (context.tokens[~context.valid] == 0).all()
+
+
+@pytest.mark.parametrize("th", [1, 5, 50])
+def test_agent_encoder_any_history_length(th: int) -> None:
+    enc = tiny_config().encoder
+    x = torch.randn(2, 3, th, 6)
+    mask = torch.ones(2, 3, th, dtype=torch.bool)
+    out = AgentEncoder(enc, C)(x, mask, torch.zeros(2, 3, dtype=torch.long))
+    assert out.shape == (2, 3, C)
+
+
+def test_context_encoder_ignores_padding_tokens(setup) -> None:
+    config, batch, agents, lanes, context, _ = setup
+    enc = ContextEncoder(config.encoder, C).eval()
+    na = agents.shape[1]
+    valid_a = batch.agent_mask.any(-1)
+    a_pose = agent_poses(batch.agent_features, batch.agent_mask)
+    nm = lanes.shape[1]
+    l_valid = torch.arange(nm)[None] < batch.lane_count[:, None]
+    l_pose = lane_poses(batch.lane_features)
+    out1 = enc(agents, valid_a, a_pose, lanes, l_valid, l_pose).tokens
+    garbage = lanes.clone()
+    garbage[~l_valid] = 100.0
+    out2 = enc(agents, valid_a, a_pose, garbage, l_valid, l_pose).tokens
+    torch.testing.assert_close(out1[:, :na], out2[:, :na])
+
+
+def test_qirl_head_gathers_grid_tokens_along_grts(setup) -> None:
+    config, batch, *_, grid_tokens = setup
+    head = QIRLHead(config.qirl, config.grid, C)
+    gen = torch.Generator().manual_seed(0)
+    r = head(grid_tokens, num_rollouts=5, generator=gen, demo_path=batch.demo_path, demo_length=batch.demo_length)
+    b = grid_tokens.shape[0]
+    assert r.reward.shape == (b, 12, 12)
+    assert r.irl_nll.shape == (b,) and torch.isfinite(r.irl_nll).all()
+    assert r.cells.shape == (b, 5, 9, 2) and r.positions.shape == (b, 5, 9, 2)
+    tokens = r.sequence_tokens()
+    assert tokens.shape == (b, 5, 9, C)
+    assert (r.cells[:, :, 0] == torch.tensor(config.grid.agent_cell)).all()
+    bb, ll, tt = 1, 3, 4
+    i, j = r.cells[bb, ll, tt].tolist()
+    torch.testing.assert_close(tokens[bb, ll, tt], grid_tokens[bb, i * 12 + j])
+    torch.testing.assert_close(r.positions[bb, ll, tt], torch.tensor([(i - 3) * 2.0, (j - 6) * 2.0]))
+
+
+def test_cross_attention_reasoner_shape(setup) -> None:
+    config, *_, grid_tokens = setup
+    r = CrossAttentionReasoner(7, config.encoder, C)(grid_tokens)
+    assert r.tokens.shape == (grid_tokens.shape[0], 7, 1, C) and r.positions is None and r.reward is None
+
+
+@pytest.mark.parametrize("hw", [(12, 12), (25, 25), (48, 32)])
+def test_occupancy_head_shapes(hw) -> None:
+    head = OccupancyHead(_ogm(4), C)
+    h, w = hw
+    out = head(torch.randn(2, h * w, C), torch.randn(2, h, w), (h, w))
+    assert out.shape == (2, 4, h, w)
+    assert head(torch.randn(2, h * w, C), None, (h, w)).shape == (2, 4, h, w)
+
+
+def _ogm(steps: int) -> OGMConfig:
+    cfg = OGMConfig(base_channels=8, levels=2)
+    cfg.steps = steps
+    return cfg
+
+
+def test_proposal_decoder_cell_embedding_equals_token_path(setup) -> None:
+    config, batch, _, _, context, grid_tokens = setup
+    torch.manual_seed(1)
+    head = QIRLHead(config.qirl, config.grid, C)
+    dec = ProposalDecoder(config.decoder, config.encoder, C, reasoning_steps=9, num_queries=1, has_positions=True)
+    r = head(grid_tokens, num_rollouts=6, generator=torch.Generator().manual_seed(0))
+    fast = dec(context, r)
+    slow = dec(context, Reasoning(tokens=r.sequence_tokens(), positions=r.positions))
+    assert fast.trajectories.shape == (grid_tokens.shape[0], 6, 8, 2)
+    assert fast.features.shape == (grid_tokens.shape[0], 6, C)
+    torch.testing.assert_close(fast.trajectories, slow.trajectories, rtol=1e-4, atol=1e-5)
+
+
+def test_proposal_decoder_without_reasoning(setup) -> None:
+    config, _, _, _, context, _ = setup
+    dec = ProposalDecoder(config.decoder, config.encoder, C, reasoning_steps=0, num_queries=10)
+    out = dec(context, None)
+    assert out.trajectories.shape == (context.tokens.shape[0], 10, 8, 2)
+
+
+def test_kmeans_shapes_order_and_gradient() -> None:
+    torch.manual_seed(0)
+    centres = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    pts = torch.cat([centres[k] + 0.1 * torch.randn(n, 2) for k, n in enumerate([5, 3, 8])])[None].repeat(2, 1, 1)
+    pts.requires_grad_(True)
+    out = kmeans(pts, 3, iterations=5)
+    assert out.means.shape == (2, 3, 2) and out.sizes.tolist() == [[8, 5, 3]] * 2
+    torch.testing.assert_close(out.means[0], torch.stack([pts[0, 8:].mean(0), pts[0, :5].mean(0), pts[0, 5:8].mean(0)]))
+    assert out.assignment.shape == (2, 16) and (out.assignment[0, :5] == 1).all()
+    out.means[:, 0].sum().backward()
+    assert pts.grad[0, 8:].abs().sum() > 0 and pts.grad[0, :8].abs().sum() == 0
+    again = kmeans(pts.detach(), 3, iterations=5)
+    assert torch.equal(again.means, out.means.detach())
+
+
+def test_kmeans_fewer_points_than_clusters_and_duplicates() -> None:
+    pts = torch.tensor([[[0.0, 0.0], [1.0, 1.0]]], requires_grad=True)
+    out = kmeans(pts, 4)
+    assert out.means.shape == (1, 4, 2)
+    assert out.sizes.tolist() == [[1, 1, 0, 0]]
+    assert torch.isfinite(out.means).all()
+    # empty clusters return their seed point (here the repeated first seed)
+    same = torch.zeros(1, 5, 2)
+    dup = kmeans(same, 3)
+    assert dup.sizes.tolist() == [[5, 0, 0]] and torch.equal(dup.means, torch.zeros(1, 3, 2))
+    assert farthest_point_seeds(torch.tensor([[[0.0], [5.0], [1.0]]]), 2).tolist() == [[2, 1]]
+
+
+@pytest.mark.parametrize("refine_layers", [0, 2])
+def test_trajectory_queries_shape(setup, refine_layers: int) -> None:
+    config, *_, context, _ = setup
+    dec = tiny_decoder(refine_layers=refine_layers)
+    dec.future_steps = 8
+    tq = TrajectoryQueries(dec, config.encoder, C)
+    b = context.tokens.shape[0]
+    assert tq(torch.randn(b, 3, 8, 2), torch.randn(b, 3, C), context).shape == (b, 3, 8, C)
+
+
+@pytest.mark.parametrize(
+    "head", ["mlp", pytest.param("mamba", marks=needs_mamba), pytest.param("bimamba", marks=needs_mamba)]
+)
+@pytest.mark.parametrize("mode_sa", [True, False])
+def test_mode_decoder_shapes(head: str, mode_sa: bool) -> None:
+    config = tiny_config()
+    dec = tiny_decoder(head=head, mode_self_attention=mode_sa, mamba_layers=1)
+    dec.future_steps = 8
+    md = ModeDecoder(dec, config.encoder, C)
+    out = md(torch.randn(2, 3, 8, C), torch.tensor([[0.5, 0.25, 0.25]] * 2))
+    assert out.offsets.shape == (2, 3, 8, 2) and out.logits.shape == (2, 3)
+
+
+def test_grid_config_derives_agent_cell() -> None:
+    g = GridConfig(height=16, width=10)
+    assert g.agent_cell == (4, 5) and g.num_cells == 160
+    assert g.spec.agent_cell == (4, 5)
