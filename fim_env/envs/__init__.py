@@ -10,7 +10,24 @@ from __future__ import annotations
 GRID_ENV_ID = "FiM-Grid-v0"
 """Id of :class:`fim_env.envs.grid_env.FiMGridEnv` in gymnasium's registry."""
 
-__all__ = ["GRID_ENV_ID", "register_envs"]
+MULTI_AGENT_ENV_NAME = "fim_multi_agent_v0"
+"""``metadata["name"]`` of the PettingZoo env :class:`fim_env.envs.multi_agent.FiMMultiAgentEnv`."""
+
+_LAZY = {"FiMMultiAgentEnv": "FiMMultiAgentEnv", "parallel_env": "parallel_env", "aec_env": "env"}
+
+__all__ = ["GRID_ENV_ID", "MULTI_AGENT_ENV_NAME", "aec_env", "parallel_env", "register_envs"]
+
+
+def __getattr__(name: str):
+    """Lazy access to the PettingZoo env (``fim_env.envs.parallel_env(...)``, ``aec_env(...)``).
+
+    Importing :mod:`fim_env.envs.multi_agent` pulls in pettingzoo and torch, so it happens on first use only.
+    """
+    if name in _LAZY:
+        from fim_env.envs import multi_agent
+
+        return getattr(multi_agent, _LAZY[name])
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def register_envs() -> None:
