@@ -22,7 +22,7 @@ from .soft_vi import soft_value_iteration, state_visitation
 __all__ = ["DeepMaxEntResult", "LinearMaxEntResult", "feature_counts", "fit_deep_maxent", "fit_linear_maxent"]
 
 
-def feature_counts(features: torch.Tensor, visitation: torch.Tensor) -> torch.Tensor:
+def feature_counts(features: torch.Tensor, *, visitation: torch.Tensor) -> torch.Tensor:
     """Feature counts ``sum_s visitation[b, s] * features[b, :, s]``.
 
     Args:
@@ -185,7 +185,7 @@ def fit_linear_maxent(
             callback,
         )
     N, F, H, W, T, vmask, st, demo = _check_common(features, demo_path, start, horizon, valid, demo_length, moves)
-    emp_all = feature_counts(features, demo.counts)  # [N, F]
+    emp_all = feature_counts(features, visitation=demo.counts)  # [N, F]
     theta = torch.zeros(F, dtype=features.dtype) if init is None else init.detach().clone().to(features.dtype)
     if theta.shape != (F,):
         raise ValueError(f"init must have shape [{F}], got {tuple(theta.shape)}")
@@ -201,7 +201,7 @@ def fit_linear_maxent(
             r = torch.einsum("bfhw,f->bhw", f, theta)
             res = soft_value_iteration(r, horizon=T, valid=v, moves=moves, start=s)
             svf = state_visitation(res).svf
-            exp_c = feature_counts(f, svf)
+            exp_c = feature_counts(f, visitation=svf)
             counts = demo.counts if idx is None else demo.counts[idx]
             demo_r = torch.where(counts > 0, r * counts, torch.zeros_like(counts)).sum(dim=(1, 2))
             loss = (res.log_z - demo_r).mean()
@@ -286,7 +286,7 @@ def _fit_linear_grouped(
     weight = torch.bincount(si, minlength=S).to(features.dtype) / N  # [S] share of demos per scene
     emp_counts = torch.zeros((S, H, W), dtype=features.dtype, device=features.device)
     emp_counts.index_add_(0, si, demo.counts)
-    emp = feature_counts(features, emp_counts).sum(0) / N  # [F]
+    emp = feature_counts(features, visitation=emp_counts).sum(0) / N  # [F]
     demo_reward_counts = emp_counts  # sum of demo counts per scene
     theta = torch.zeros(F, dtype=features.dtype) if init is None else init.detach().clone().to(features.dtype)
     if theta.shape != (F,):
@@ -300,7 +300,7 @@ def _fit_linear_grouped(
             r = torch.einsum("bfhw,f->bhw", features, theta)
             res = soft_value_iteration(r, horizon=T, valid=vmask, moves=moves, start=st)
             svf = state_visitation(res).svf
-            exp_c = (feature_counts(features, svf) * weight[:, None]).sum(0)
+            exp_c = (feature_counts(features, visitation=svf) * weight[:, None]).sum(0)
             dr = torch.where(demo_reward_counts > 0, r * demo_reward_counts, 0.0).sum()
             loss = ((res.log_z * weight).sum() - dr / N).item()
         return loss, exp_c

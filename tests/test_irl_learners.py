@@ -66,8 +66,8 @@ def test_linear_maxent_recovers_feature_counts():
     # the learned policy's counts also match the true reward's expected counts
     res = soft_value_iteration(result.reward(feats), horizon=T, start=start)
     true = soft_value_iteration(torch.einsum("sfhw,f->shw", feats, TRUE_THETA), horizon=T, start=start)
-    c_learned = feature_counts(feats, state_visitation(res).svf).mean(0)
-    c_true = feature_counts(feats, state_visitation(true).svf).mean(0)
+    c_learned = feature_counts(feats, visitation=state_visitation(res).svf).mean(0)
+    c_true = feature_counts(feats, visitation=state_visitation(true).svf).mean(0)
     assert ((c_learned - c_true).abs() / c_true.abs() < 0.1).all()
 
 
@@ -121,8 +121,9 @@ def test_deep_maxent_fits():
     assert result.history[-1] - true_nll < 0.1 * (result.history[0] - true_nll)  # closes >= 90% of the gap
     with torch.no_grad():
         r = model(feats)[:, 0]
-    exp_c = feature_counts(feats, state_visitation(soft_value_iteration(r, horizon=T, start=start)).svf).mean(0)
-    emp_c = feature_counts(f, demo_visitation(demo, start=st, horizon=T, shape=(len(f), H, W))).mean(0)
+    svf = state_visitation(soft_value_iteration(r, horizon=T, start=start)).svf
+    exp_c = feature_counts(feats, visitation=svf).mean(0)
+    emp_c = feature_counts(f, visitation=demo_visitation(demo, start=st, horizon=T, shape=(len(f), H, W))).mean(0)
     assert ((exp_c - emp_c).abs() / emp_c.abs() < 0.1).all(), (exp_c, emp_c)
     # deterministic per seed
     again = fit_deep_maxent(
