@@ -82,18 +82,19 @@ class DeepMaxEntResult:
     step_losses: list[float] = field(default_factory=list)
 
 
-def _check_common(features, demo_path, start, horizon, valid, demo_length, moves):
+def _check_features(features: object, layout: str) -> None:
+    """Raise unless ``features`` is a float32/float64 tensor with 4 dimensions (``layout`` names them)."""
     if (
         not isinstance(features, torch.Tensor)
         or features.ndim != 4
-        or features.dtype
-        not in (
-            torch.float32,
-            torch.float64,
-        )
+        or features.dtype not in (torch.float32, torch.float64)
     ):
         got = tuple(features.shape) if isinstance(features, torch.Tensor) else type(features).__name__
-        raise ValueError(f"features must be a float tensor [N, F, H, W], got {got}")
+        raise ValueError(f"features must be a float tensor {layout}, got {got}")
+
+
+def _check_common(features, demo_path, start, horizon, valid, demo_length, moves):
+    _check_features(features, "[N, F, H, W]")
     N, F, H, W = features.shape
     T = check_horizon(horizon)
     vmask = check_valid(valid, (N, H, W))
@@ -251,17 +252,7 @@ def _fit_linear_grouped(
     callback,
 ) -> LinearMaxEntResult:
     """:func:`fit_linear_maxent` with demos grouped by scene (one solve per scene and update)."""
-    if (
-        not isinstance(features, torch.Tensor)
-        or features.ndim != 4
-        or features.dtype
-        not in (
-            torch.float32,
-            torch.float64,
-        )
-    ):
-        got = tuple(features.shape) if isinstance(features, torch.Tensor) else type(features).__name__
-        raise ValueError(f"features must be a float tensor [S, F, H, W], got {got}")
+    _check_features(features, "[S, F, H, W]")
     S, F, H, W = features.shape
     T = check_horizon(horizon)
     vmask = check_valid(valid, (S, H, W))
