@@ -1,0 +1,123 @@
+"""Constant-velocity baselines in the target-centric frame of a :class:`~fim_predictor.data.dataset.Batch`.
+
+Velocity. The target is agent 0; its velocity is ``(vx, vy)`` of ``agent_features`` at the last history step
+(already in the target frame, m/s). When that speed is below ``min_speed`` (a source without velocities, or a
+stopped agent) the baseline falls back to the finite difference of the target's last two *observed* history
+positions, divided by the steps between them (so it needs no time step); with fewer than two observed steps the
+agent stays where it is.
+
+Time step. Samples carry no frame rate, so ``dt`` (seconds per step) defaults to the rate of each sample's
+``source``: 0.5 s for ``scenarionet/nuscenes`` (the builder's 2 Hz keyframe windows) and 0.1 s for every other
+known source (Argoverse 1/2, other ScenarioNet datasets, highway-env, synthetic test scenes). Pass ``dt`` to
+override it.
+
+Multi-mode variant (``num_modes > 1``): the constant-velocity direction rotated by ``num_modes`` headings spread
+evenly over ``[-spread, +spread]``, mode 0 straight ahead, then alternating left/right by growing angle; the
+probabilities are a Gaussian in the angle (``sigma = spread / 2``), normalised, so straight ahead is the most
+probable mode. This is the "constant velocity and heading" family behind the nuScenes physics baselines.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import torch
+
+if TYPE_CHECKING:
+    from fim_predictor.data.dataset import Batch
+
+__all__ = ["DEFAULT_STEP_SECONDS", "constant_velocity", "step_seconds"]
+
+DEFAULT_STEP_SECONDS = 0.1
+"""Seconds per step for sources not listed in :data:`STEP_SECONDS` (10 Hz)."""
+
+STEP_SECONDS: dict[str, float] = {"scenarionet/nuscenes": 0.5}
+"""Seconds per step of the samples of a source, where it differs from :data:`DEFAULT_STEP_SECONDS`."""
+
+
+def step_seconds(source: str) -> float:
+    """Seconds per step of the samples of ``source`` (see the module docstring)."""
+    return STEP_SECONDS.get(str(source), DEFAULT_STEP_SECONDS)
+
+
+def _velocity(batch: Batch, dt: torch.Tensor, min_speed: float) -> torch.Tensor:
+    """``[B, 2]`` displacement per step of agent 0 (target frame)."""
+    feats = batch.agent_features[:, 0].to(torch.float64)  # [B, Th, 6]
+    mask = batch.agent_mask[:, 0]  # [B, Th]
+    th = feats.shape[1]
+    step = feats[:, -1, 4:6] * dt[:, None]  # [B, 2] from the velocity features
+    slow = step.norm(dim=-1) < min_speed * dt
+    # finite difference of the last two observed steps
+    index = torch.arange(th, device=feats.device).expand_as(mask)
+    last = torch.where(mask, index, -1).amax(dim=1)  # [B]
+    before = torch.where(mask & (index < last[:, None]), index, -1).amax(dim=1)  # [B]
+    ok = before >= 0
+    rows = torch.arange(len(feats), device=feats.device)
+    p1 = feats[rows, last.clamp(min=0), :2]
+    p0 = feats[rows, before.clamp(min=0), :2]
+    gap = (last - before).clamp(min=1).to(feats.dtype)[:, None]
+    diff = torch.where(ok[:, None], (p1 - p0) / gap, torch.zeros_like(p1))
+    return torch.where(slow[:, None], diff, step)
+
+
+def constant_velocity(
+    batch: Batch,
+    *,
+    num_modes: int = 1,
+    dt: float | Sequence[float] | torch.Tensor | None = None,
+    spread: float = math.radians(20.0),
+    min_speed: float = 0.05,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Constant-velocity predictions for the targets of a batch.
+
+    Args:
+        batch: The batch (agent 0 of each sample is the target; frame: the target at the origin facing +x).
+        num_modes: ``K``; 1 gives the plain baseline, more the heading-spread variant.
+        dt: Seconds per step: a number, one per sample, or None for the source's rate (:func:`step_seconds`).
+        spread: Largest heading offset in radians of the multi-mode variant.
+        min_speed: m/s below which the velocity features count as missing (finite-difference fallback).
+
+    Returns:
+        ``(trajectories [B, K, Tf, 2], probabilities [B, K])`` float32 on the batch's device, ``Tf`` the
+        batch's future length; trajectories start one step after the current position.
+
+    Raises:
+        ValueError: If ``num_modes < 1`` or ``dt`` is not positive.
+    """
+    if num_modes < 1:
+        raise ValueError(f"num_modes must be >= 1, got {num_modes}")
+    device = batch.agent_features.device
+    b, tf = batch.future.shape[:2]
+    if dt is None:
+        dt_t = torch.tensor([step_seconds(s) for s in batch.source], dtype=torch.float64, device=device)
+    else:
+        dt_t = torch.as_tensor(dt, dtype=torch.float64, device=device).expand(b).clone()
+    if not bool((dt_t > 0).all()):
+        raise ValueError(f"dt must be > 0 seconds, got {dt_t.tolist()}")
+    velocity = _velocity(batch, dt_t, min_speed)  # [B, 2] metres per step
+    start = batch.agent_features[:, 0, -1, :2].to(torch.float64)  # [B, 2], the origin for a well-formed sample
+    angles = _mode_angles(num_modes, spread).to(device)  # [K]
+    c, s = torch.cos(angles), torch.sin(angles)
+    rotated = torch.stack(
+        [c * velocity[:, None, 0] - s * velocity[:, None, 1], s * velocity[:, None, 0] + c * velocity[:, None, 1]],
+        dim=-1,
+    )  # [B, K, 2]
+    steps = torch.arange(1, tf + 1, dtype=torch.float64, device=device)  # [Tf]
+    traj = start[:, None, None] + steps[None, None, :, None] * rotated[:, :, None]  # [B, K, Tf, 2]
+    if num_modes == 1:
+        prob = torch.ones(b, 1, dtype=torch.float64, device=device)
+    else:
+        weight = torch.exp(-0.5 * (angles / max(spread / 2.0, 1e-9)) ** 2)
+        prob = (weight / weight.sum()).expand(b, num_modes)
+    return traj.float(), prob.float().contiguous()
+
+
+def _mode_angles(num_modes: int, spread: float) -> torch.Tensor:
+    """``[K]`` heading offsets: 0, then ``+a, -a`` for ``a = spread * j / m``, ``j = 1..m``, ``m = ceil((K-1)/2)``."""
+    m = math.ceil((num_modes - 1) / 2)
+    angles = [0.0]
+    for j in range(1, m + 1):
+        angles += [spread * j / m, -spread * j / m]
+    return torch.tensor(angles[:num_modes], dtype=torch.float64)

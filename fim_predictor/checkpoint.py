@@ -1,0 +1,356 @@
+r"""Checkpoints of the FiM predictor: one self-verifying file per checkpoint, written atomically.
+
+File layout (``FORMAT``)::
+
+    b"FIMCKPT1\\n" + <64 hex chars: sha256 of the payload> + b"\\n" + <payload: torch.save of a plain dict>
+
+The payload holds only tensors and plain containers (the model config as a dict, see :func:`config_to_dict`), so
+it is read back with ``torch.load(weights_only=True)``: loading a checkpoint never runs pickled code. The hash
+is checked before the payload is unpickled, so a truncated or corrupted file is reported as such.
+
+Writing goes to a temporary file in the same folder, is flushed and fsynced, then ``os.replace``-d over the
+target: a crash or a full disk at any moment leaves either the old or the new checkpoint, never a mix.
+
+Usage::
+
+    save_checkpoint("run/last.pt", Checkpoint(config=model.config, model_state=model.state_dict(), step=10, epoch=0))
+    model = load_model("run/last.pt", device="cuda")
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import os
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from fim_predictor.model.config import (
+    DecoderConfig,
+    EncoderConfig,
+    FiMConfig,
+    GridConfig,
+    LossConfig,
+    OGMConfig,
+    QIRLConfig,
+)
+from fim_predictor.model.fim import FiMModel
+
+__all__ = [
+    "DEFAULT_CHECKPOINT",
+    "FORMAT",
+    "Checkpoint",
+    "CheckpointError",
+    "CheckpointWriteError",
+    "config_diff",
+    "config_from_dict",
+    "config_to_dict",
+    "load_checkpoint",
+    "load_model",
+    "save_checkpoint",
+]
+
+FORMAT = "fim-checkpoint/1"
+_MAGIC = b"FIMCKPT1\n"
+_HEADER_LEN = len(_MAGIC) + 64 + 1
+_SUB_CONFIGS: dict[str, type] = {
+    "encoder": EncoderConfig,
+    "grid": GridConfig,
+    "qirl": QIRLConfig,
+    "ogm": OGMConfig,
+    "decoder": DecoderConfig,
+    "loss": LossConfig,
+}
+
+_ASSET = Path(__file__).resolve().parent / "assets" / "fim_highway.pt"
+DEFAULT_CHECKPOINT: Path | None = _ASSET if _ASSET.is_file() else None
+"""The shipped pretrained highway-env checkpoint, or None when the package carries none."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be used: missing, corrupt, of another format, or for another model config."""
+
+
+class CheckpointWriteError(OSError):
+    """Writing a checkpoint failed (e.g. disk full); the previous file at the target path is intact."""
+
+
+@dataclass
+class Checkpoint:
+    """Everything a training run needs to continue exactly, and a model needs to predict.
+
+    Attributes:
+        config: The model config.
+        model_state: ``model.state_dict()`` (unwrapped from DDP).
+        step: Optimiser steps done.
+        epoch: The epoch the next step belongs to.
+        optimizer_state: ``optimizer.state_dict()``.
+        scheduler_state: ``scheduler.state_dict()``.
+        rng_state: Random states (torch, numpy, python, cuda) of the saving process.
+        data_state: Data position: ``epoch``, ``batch`` (batches of that epoch done), ``seed``.
+        train_config: The full resolved training config (the YAML as a dict).
+        metrics: Validation metrics at save time.
+    """
+
+    config: FiMConfig
+    model_state: dict[str, torch.Tensor]
+    step: int = 0
+    epoch: int = 0
+    optimizer_state: dict | None = None
+    scheduler_state: dict | None = None
+    rng_state: dict | None = None
+    data_state: dict | None = None
+    train_config: dict | None = None
+    metrics: dict[str, float] | None = None
+
+
+# ------------------------------------------------------------------------------------------------ config dicts
+def config_to_dict(config: FiMConfig) -> dict[str, Any]:
+    """The init fields of a :class:`FiMConfig` (and its sub-configs) as a plain, YAML/JSON-able dict.
+
+    Derived fields (``init=False``) are left out; tuples become lists.
+    """
+
+    def plain(obj: Any) -> Any:
+        if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+            return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
+        if isinstance(obj, (tuple, list)):
+            return [plain(v) for v in obj]
+        return obj
+
+    return plain(config)
+
+
+def config_from_dict(data: dict[str, Any]) -> FiMConfig:
+    """Rebuild a :class:`FiMConfig` from :func:`config_to_dict` output (or a partial dict: missing = default).
+
+    Raises:
+        ValueError: For an unknown key (naming it and the valid ones) or an invalid value.
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f"a model config must be a mapping, got {type(data).__name__}")
+    kwargs: dict[str, Any] = {}
+    top = {f.name for f in dataclasses.fields(FiMConfig) if f.init}
+    for key, value in data.items():
+        if key not in top:
+            raise ValueError(f"unknown model config key {key!r}; valid keys: {sorted(top)}")
+        if key in _SUB_CONFIGS:
+            kwargs[key] = _sub_from_dict(key, value)
+        else:
+            kwargs[key] = value
+    return FiMConfig(**kwargs)
+
+
+def _sub_from_dict(name: str, value: Any) -> Any:
+    cls = _SUB_CONFIGS[name]
+    if isinstance(value, cls):
+        return dataclasses.replace(value)
+    if not isinstance(value, dict):
+        raise ValueError(f"model config {name!r} must be a mapping, got {type(value).__name__}")
+    valid = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(value) - valid)
+    if unknown:
+        raise ValueError(f"unknown model config key(s) {[f'{name}.{k}' for k in unknown]}; valid: {sorted(valid)}")
+    values = dict(value)
+    if name == "grid" and values.get("agent_cell") is not None:
+        values["agent_cell"] = tuple(int(v) for v in values["agent_cell"])
+    hints = typing.get_type_hints(cls)
+    for key, v in values.items():
+        if hints.get(key) is float and isinstance(v, int) and not isinstance(v, bool):
+            values[key] = float(v)
+    return cls(**values)
+
+
+def config_diff(a: FiMConfig, b: FiMConfig) -> list[str]:
+    """Dotted names of the fields where two model configs differ, e.g. ``["grid.height", "hidden_size"]``."""
+
+    def flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            if isinstance(v, dict):
+                out.update(flat(v, f"{prefix}{k}."))
+            else:
+                out[f"{prefix}{k}"] = v
+        return out
+
+    fa, fb = flat(config_to_dict(a)), flat(config_to_dict(b))
+    return sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
+
+
+# ---------------------------------------------------------------------------------------------------- saving
+def _payload(checkpoint: Checkpoint) -> dict[str, Any]:
+    return {
+        "format": FORMAT,
+        "config": config_to_dict(checkpoint.config),
+        "model_state": {k: v.detach().cpu() for k, v in checkpoint.model_state.items()},
+        "step": int(checkpoint.step),
+        "epoch": int(checkpoint.epoch),
+        "optimizer_state": checkpoint.optimizer_state,
+        "scheduler_state": checkpoint.scheduler_state,
+        "rng_state": checkpoint.rng_state,
+        "data_state": checkpoint.data_state,
+        "train_config": checkpoint.train_config,
+        "metrics": None if checkpoint.metrics is None else {k: float(v) for k, v in checkpoint.metrics.items()},
+    }
+
+
+def _write_bytes(handle: typing.BinaryIO, data: bytes) -> None:
+    """Write all of ``data`` (a seam for tests that simulate a full disk)."""
+    view = memoryview(data)
+    chunk = 1 << 20
+    for start in range(0, len(view), chunk):
+        handle.write(view[start : start + chunk])
+
+
+def save_checkpoint(path: str | os.PathLike[str], checkpoint: Checkpoint) -> Path:
+    """Write a checkpoint atomically, with a content hash.
+
+    Args:
+        path: Target file; its folder is created if needed.
+        checkpoint: What to save. Tensors are moved to the CPU.
+
+    Returns:
+        The path written.
+
+    Raises:
+        CheckpointWriteError: If writing fails (e.g. ``ENOSPC``); the temporary file is removed and a previous
+            file at ``path`` is left as it was.
+        CheckpointError: If the checkpoint holds something that is not a tensor or plain container.
+    """
+    target = Path(path)
+    buffer = io.BytesIO()
+    try:
+        torch.save(_payload(checkpoint), buffer)
+    except Exception as error:  # noqa: BLE001 - report what could not be serialised
+        raise CheckpointError(f"{target}: cannot serialise the checkpoint: {error}") from error
+    data = buffer.getvalue()
+    digest = hashlib.sha256(data).hexdigest().encode()
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as handle:
+            handle.write(_MAGIC + digest + b"\n")
+            _write_bytes(handle, data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, target)
+        _fsync_dir(target.parent)
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        kept = "the previous checkpoint there is intact" if target.exists() else "nothing was written"
+        raise CheckpointWriteError(
+            error.errno, f"could not write checkpoint {target} ({error.strerror or error}); {kept}"
+        ) from error
+    return target
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+# --------------------------------------------------------------------------------------------------- loading
+def load_checkpoint(path: str | os.PathLike[str], *, map_location: str | torch.device = "cpu") -> Checkpoint:
+    """Read and verify a checkpoint written by :func:`save_checkpoint`.
+
+    Args:
+        path: The file.
+        map_location: Where tensors are loaded (``torch.load``'s ``map_location``).
+
+    Returns:
+        The :class:`Checkpoint`.
+
+    Raises:
+        CheckpointError: If the file is missing or unreadable, not a FiM checkpoint, truncated or corrupt (hash
+            mismatch), or its content is malformed; the message names the file and the problem.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"checkpoint {p} does not exist" if not p.exists() else f"checkpoint {p} is not a file")
+    try:
+        raw = p.read_bytes()
+    except OSError as error:
+        raise CheckpointError(f"checkpoint {p} is unreadable: {error}") from error
+    if not raw.startswith(_MAGIC):
+        raise CheckpointError(f"{p} is not a FiM checkpoint (no {_MAGIC[:-1].decode()} header; wrong format)")
+    if len(raw) < _HEADER_LEN or raw[_HEADER_LEN - 1 : _HEADER_LEN] != b"\n":
+        raise CheckpointError(f"checkpoint {p} is truncated (incomplete header)")
+    stored = raw[len(_MAGIC) : _HEADER_LEN - 1].decode("ascii", errors="replace")
+    data = raw[_HEADER_LEN:]
+    actual = hashlib.sha256(data).hexdigest()
+    if actual != stored:
+        raise CheckpointError(
+            f"checkpoint {p} is corrupt or truncated: sha256 of its {len(data)} payload bytes is {actual[:12]}..., "
+            f"the header says {stored[:12]}..."
+        )
+    try:
+        payload = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+    except Exception as error:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise CheckpointError(f"checkpoint {p} cannot be read: {error}") from error
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(f"checkpoint {p} has format {found!r}, expected {FORMAT!r}")
+    try:
+        config = config_from_dict(payload["config"])
+        return Checkpoint(
+            config=config,
+            model_state=dict(payload["model_state"]),
+            step=int(payload["step"]),
+            epoch=int(payload["epoch"]),
+            optimizer_state=payload.get("optimizer_state"),
+            scheduler_state=payload.get("scheduler_state"),
+            rng_state=payload.get("rng_state"),
+            data_state=payload.get("data_state"),
+            train_config=payload.get("train_config"),
+            metrics=payload.get("metrics"),
+        )
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(f"checkpoint {p} is malformed: {error}") from error
+
+
+def load_model(
+    path: str | os.PathLike[str], *, device: str | torch.device = "cpu", config: FiMConfig | None = None
+) -> FiMModel:
+    """A :class:`FiMModel` with the weights of a checkpoint, in eval mode, on ``device``.
+
+    Args:
+        path: The checkpoint.
+        device: Where the model goes.
+        config: If given, the model config the caller expects; it must equal the checkpoint's.
+
+    Raises:
+        CheckpointError: As :func:`load_checkpoint`; if ``config`` differs from the checkpoint's (naming the
+            fields); if the weights do not fit the model.
+    """
+    checkpoint = load_checkpoint(path, map_location="cpu")
+    if config is not None:
+        diff = config_diff(config, checkpoint.config)
+        if diff:
+            a, b = config_to_dict(config), config_to_dict(checkpoint.config)
+            shown = ", ".join(f"{k} (requested {_get(a, k)!r}, checkpoint {_get(b, k)!r})" for k in diff[:10])
+            raise CheckpointError(f"checkpoint {path} was trained with another model config: {shown}")
+    model = FiMModel(checkpoint.config)
+    try:
+        model.load_state_dict(checkpoint.model_state)
+    except RuntimeError as error:
+        raise CheckpointError(f"checkpoint {path}: weights do not fit the model: {error}") from error
+    return model.to(device).eval()
+
+
+def _get(d: dict[str, Any], dotted: str) -> Any:
+    for part in dotted.split("."):
+        d = d.get(part) if isinstance(d, dict) else None  # type: ignore[assignment]
+    return d

@@ -1,0 +1,149 @@
+"""Checkpoints: round trip, content hash, corrupt/missing/wrong-format files, config mismatch, full disk."""
+
+from __future__ import annotations
+
+import errno
+
+import pytest
+import torch
+from test_model_support import one_torch_thread, tiny_batch, tiny_config  # noqa: F401 (autouse fixture)
+
+import fim_predictor.checkpoint as ckpt
+from fim_predictor.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    CheckpointWriteError,
+    config_diff,
+    config_from_dict,
+    config_to_dict,
+    load_checkpoint,
+    load_model,
+    save_checkpoint,
+)
+from fim_predictor.model import FiMModel, preset_config
+
+
+def _checkpoint(step: int = 3) -> tuple[Checkpoint, FiMModel]:
+    torch.manual_seed(0)
+    config = tiny_config()
+    model = FiMModel(config)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    batch = tiny_batch(config)
+    model.loss(batch, model(batch, generator=torch.Generator().manual_seed(0))).total.backward()
+    opt.step()
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5)
+    ck = Checkpoint(
+        config=config,
+        model_state=model.state_dict(),
+        step=step,
+        epoch=1,
+        optimizer_state=opt.state_dict(),
+        scheduler_state=sched.state_dict(),
+        rng_state={"torch": torch.get_rng_state(), "python": [3, [1, 2, 3], None]},
+        data_state={"epoch": 1, "batch": 2, "seed": 0},
+        train_config={"train": {"epochs": 2}, "out": "x"},
+        metrics={"brier-minFDE_6": 1.5},
+    )
+    return ck, model
+
+
+@pytest.mark.parametrize("name", ["highway", "av2", "nuscenes"])
+def test_config_dict_round_trip(name: str) -> None:
+    config = preset_config(name)
+    assert config_from_dict(config_to_dict(config)) == config
+    assert config_diff(config, config) == []
+
+
+def test_config_from_dict_rejects_unknown_keys() -> None:
+    with pytest.raises(ValueError, match="hidden"):
+        config_from_dict({"hiden_size": 3})
+    with pytest.raises(ValueError, match="grid.heigth"):
+        config_from_dict({"grid": {"heigth": 3}})
+
+
+def test_round_trip_and_load_model(tmp_path) -> None:
+    ck, model = _checkpoint()
+    path = save_checkpoint(tmp_path / "sub" / "a.pt", ck)
+    back = load_checkpoint(path)
+    assert back.config == ck.config and back.step == 3 and back.epoch == 1
+    assert back.data_state == ck.data_state and back.train_config == ck.train_config and back.metrics == ck.metrics
+    assert all(torch.equal(back.model_state[k], v) for k, v in ck.model_state.items())
+    assert torch.equal(back.rng_state["torch"], ck.rng_state["torch"])
+    opt = torch.optim.AdamW(FiMModel(ck.config).parameters(), lr=1e-3)
+    opt.load_state_dict(back.optimizer_state)  # a usable optimizer state
+    loaded = load_model(path, config=tiny_config())
+    assert not loaded.training
+    batch = tiny_batch(ck.config)
+    model.eval()
+    with torch.no_grad():
+        assert torch.equal(loaded(batch).trajectories, model(batch).trajectories)
+    assert not list(tmp_path.glob("sub/.*.tmp"))
+
+
+def test_missing_file(tmp_path) -> None:
+    with pytest.raises(CheckpointError, match="nope.pt.*does not exist"):
+        load_checkpoint(tmp_path / "nope.pt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_model(tmp_path / "nope.pt")
+
+
+def test_hash_mismatch_and_truncation(tmp_path) -> None:
+    ck, _ = _checkpoint()
+    path = save_checkpoint(tmp_path / "a.pt", ck)
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    bad = tmp_path / "flipped.pt"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match="flipped.pt is corrupt"):
+        load_checkpoint(bad)
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="cut.pt is corrupt or truncated"):
+        load_checkpoint(cut)
+    head = tmp_path / "head.pt"
+    head.write_bytes(path.read_bytes()[:20])
+    with pytest.raises(CheckpointError, match="truncated"):
+        load_checkpoint(head)
+
+
+def test_wrong_format(tmp_path) -> None:
+    plain = tmp_path / "plain.pt"
+    torch.save({"a": torch.zeros(2)}, plain)
+    with pytest.raises(CheckpointError, match="plain.pt is not a FiM checkpoint"):
+        load_checkpoint(plain)
+    (tmp_path / "dir.pt").mkdir()
+    with pytest.raises(CheckpointError, match="not a file"):
+        load_checkpoint(tmp_path / "dir.pt")
+
+
+def test_config_mismatch_names_fields(tmp_path) -> None:
+    ck, _ = _checkpoint()
+    path = save_checkpoint(tmp_path / "a.pt", ck)
+    other = tiny_config(hidden_size=64).replace(future_steps=12)
+    with pytest.raises(CheckpointError, match=r"future_steps \(requested 12, checkpoint 8\).*hidden_size"):
+        load_model(path, config=other)
+
+
+def test_full_disk_keeps_previous_checkpoint(tmp_path, monkeypatch) -> None:
+    ck, _ = _checkpoint(step=3)
+    path = save_checkpoint(tmp_path / "last.pt", ck)
+    before = path.read_bytes()
+
+    def half_then_enospc(handle, data: bytes) -> None:
+        handle.write(data[: len(data) // 2])
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(ckpt, "_write_bytes", half_then_enospc)
+    ck.step = 4
+    with pytest.raises(
+        CheckpointWriteError, match="last.pt.*No space left.*previous checkpoint there is intact"
+    ) as info:
+        save_checkpoint(path, ck)
+    assert info.value.errno == errno.ENOSPC
+    assert path.read_bytes() == before
+    assert load_checkpoint(path).step == 3
+    assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]  # the temp file is gone
+
+
+def test_default_checkpoint_is_a_file_or_none() -> None:
+    assert ckpt.DEFAULT_CHECKPOINT is None or ckpt.DEFAULT_CHECKPOINT.is_file()
