@@ -11,6 +11,9 @@ import sys
 _COMMANDS = {
     "demo": ("fim_predictor.demo", "generate highway-env scenes, read the real samples, save a picture"),
     "data": ("fim_predictor.data.cli", "build datasets into shards / inspect them"),
+    "train": ("fim_predictor.train", "train FiM from a YAML config (configs/*.yaml); torchrun for DDP"),
+    "evaluate": ("fim_predictor.evaluate", "metrics of a checkpoint on a dataset split vs constant velocity"),
+    "predict": ("fim_predictor.predict", "predict one agent of a scene file: JSON + picture"),
 }
 
 
@@ -20,7 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="fim",
         description="FiM toolkit commands.",
-        epilog="\n".join(f"  {name:<8}{help_}" for name, (_, help_) in _COMMANDS.items()),
+        epilog="\n".join(f"  {name:<10}{help_}" for name, (_, help_) in _COMMANDS.items()),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("command", choices=sorted(_COMMANDS), help="run `fim COMMAND --help` for its options")

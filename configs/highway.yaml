@@ -1,0 +1,54 @@
+# FiM on highway-env scenes (10 Hz, 2 s history / 3 s future, 32 x 32 grid of 2 m, K = 6).
+#
+# Data: generated on the fly from highway-env with data.highway.seed; built once (resumable) into
+# <out>/data/{train,val} with the dataset builder and reused by later runs and by --resume. Validation scenes
+# use their own seed stream, so they are held out. To train on prebuilt shards instead:
+#   python -m fim_predictor.data build --source highway --episodes 50 --out data/highway_train --seed 0
+#   python -m fim_predictor.data build --source highway --episodes 10 --out data/highway_val --seed 1
+#   python -m fim_predictor.train --config configs/highway.yaml \
+#       --set data.source=shards data.train=data/highway_train data.val=data/highway_val
+#
+# Train:   python -m fim_predictor.train --config configs/highway.yaml --out runs/highway
+# Resume:  python -m fim_predictor.train --config configs/highway.yaml --out runs/highway --resume auto
+# DDP:     torchrun --nproc_per_node 2 -m fim_predictor.train --config configs/highway.yaml --out runs/highway
+# A small model for 2 CPU cores (hidden 64, fewer rollouts, MLP head); drop the model overrides for the paper's
+# full size (hidden 128, Bi-Mamba x4).
+out: runs/highway
+model:
+  preset: highway
+  hidden_size: 64
+  encoder: {context_layers: 2, dropout: 0.0}
+  qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
+  ogm: {base_channels: 16}
+  decoder: {head: bimamba, mamba_layers: 2}
+data:
+  source: highway
+  sample: {max_agents: 16, max_lanes: 48}
+  highway:
+    env_ids: [highway-v0, merge-v0, roundabout-v0, intersection-v0]
+    train_scenes: 300
+    val_scenes: 100
+    seed: 0
+    episode_seconds: 8.0
+    workers: 2
+optim:
+  lr: 2.0e-3
+  weight_decay: 1.0e-2
+  schedule: cosine
+  warmup_steps: 20
+  min_lr_ratio: 0.05
+  grad_clip: 5.0
+train:
+  epochs: 2
+  batch_size: 16
+  eval_every: null          # validate at the end of each epoch
+  checkpoint_every: 50
+  best_metric: brier-minFDE_6
+  metrics_k: [6]
+  seed: 0
+  device: auto
+  num_workers: 0
+log:
+  tensorboard: true
+  csv: true
+  progress: true

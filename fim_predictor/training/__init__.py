@@ -1,0 +1,20 @@
+"""Training of the FiM predictor: configs, data, loop, checkpoints, logs, DDP (``python -m fim_predictor.train``)."""
+
+from .config import DEFAULTS, ConfigError, apply_overrides, load_config, model_config, parse_value
+from .data import EmptySplitError, EpochBatches
+from .trainer import LOSS_TERMS, NonFiniteLossError, TrainResult, train
+
+__all__ = [
+    "DEFAULTS",
+    "LOSS_TERMS",
+    "ConfigError",
+    "EmptySplitError",
+    "EpochBatches",
+    "NonFiniteLossError",
+    "TrainResult",
+    "apply_overrides",
+    "load_config",
+    "model_config",
+    "parse_value",
+    "train",
+]

@@ -1,0 +1,396 @@
+"""The training loop: AdamW + schedule, gradient clipping, validation, logs, atomic checkpoints, exact resume, DDP.
+
+Determinism. Step ``s`` (0-based) of rank ``r`` seeds torch's global generator and the GRT rollout generator
+with :func:`~fim_predictor.training.state.step_seed` ``(seed, s, r)``; the batch order of epoch ``e`` is a
+function of ``(seed, e)``; checkpoints hold the model, optimiser, scheduler, random states and the position in
+the epoch. So a run resumed from ``last.pt`` (even after ``kill -9``) computes the same losses as an
+uninterrupted one (bit-for-bit on the same machine and thread count).
+
+Non-finite losses or gradients (``train.nan_policy``): ``error`` (default) stops with
+:class:`NonFiniteLossError` naming the step and the loss terms; ``skip`` skips the update, counts it (CSV column
+``skipped``) and stops once more than ``train.max_skipped`` steps were skipped. Under DDP every rank takes the
+same decision (the check is reduced over ranks before the backward pass).
+
+Files in the run folder (rank 0 only): ``config.yaml`` (the resolved config), ``last.pt``, ``best.pt``,
+``train_log.csv``, ``val_log.csv``, ``tensorboard/``, ``summary.json``, and for highway-env ``data/``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from fim_predictor.checkpoint import Checkpoint, CheckpointError, config_diff, load_checkpoint, save_checkpoint
+from fim_predictor.metrics import ArgoverseAccumulator
+from fim_predictor.model.fim import FiMModel
+from fim_predictor.training import distributed as dist_utils
+from fim_predictor.training.config import ConfigError, dump, model_config
+from fim_predictor.training.data import EpochBatches, build_loader, prepare_splits, val_batches
+from fim_predictor.training.evaluation import validate
+from fim_predictor.training.logs import RunLogger
+from fim_predictor.training.schedule import lr_factor
+from fim_predictor.training.state import capture_rng, restore_rng, step_seed
+
+__all__ = ["LOSS_TERMS", "NonFiniteLossError", "TrainResult", "parameter_hash", "resolve_resume", "train"]
+
+LOSS_TERMS = ("total", "irl", "ogm", "reg_proposal", "reg_refined", "cls")
+_RESUME_SAFE_KEYS = {"out", "log", "train.epochs", "train.max_steps", "train.eval_every", "train.checkpoint_every"}
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss or the gradient norm became NaN/inf (see ``train.nan_policy``)."""
+
+
+@dataclass
+class TrainResult:
+    """What a finished run reports (also written to ``summary.json``)."""
+
+    out: str
+    step: int
+    epoch: int
+    seconds: float
+    metrics: dict[str, float] = field(default_factory=dict)
+    best: float | None = None
+    skipped: int = 0
+    train_samples: int = 0
+    val_samples: int = 0
+    param_hash: str = ""
+
+
+def resolve_resume(resume: str | None, out: Path) -> Path | None:
+    """``None`` -> None; ``"auto"`` -> ``out/last.pt`` if it exists, else None; else the path given.
+
+    Raises:
+        CheckpointError: If an explicit path does not exist.
+    """
+    if resume is None:
+        return None
+    if resume == "auto":
+        last = out / "last.pt"
+        return last if last.exists() else None
+    path = Path(resume)
+    if not path.exists():
+        raise CheckpointError(f"--resume {path}: checkpoint does not exist")
+    return path
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in d.items():
+        if isinstance(value, dict) and value:
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _warn_config_changes(old: dict[str, Any] | None, new: dict[str, Any], path: Path) -> None:
+    if not old:
+        return
+    a, b = _flat(old), _flat(new)
+    changed = [
+        k
+        for k in sorted(set(a) | set(b))
+        if a.get(k) != b.get(k) and not any(k.startswith(s) for s in _RESUME_SAFE_KEYS)
+    ]
+    if changed:
+        warnings.warn(
+            f"resuming {path} with a changed config ({', '.join(changed)}): the run will not be an exact continuation",
+            stacklevel=3,
+        )
+
+
+def parameter_hash(model: nn.Module) -> str:
+    """sha256 over every parameter's bytes (in ``named_parameters`` order): equal on all DDP ranks."""
+    digest = hashlib.sha256()
+    for name, p in model.named_parameters():
+        digest.update(name.encode())
+        digest.update(p.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _optimizer(model: nn.Module, optim: dict[str, Any]) -> torch.optim.AdamW:
+    decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
+    plain = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
+    groups = [{"params": decay, "weight_decay": optim["weight_decay"]}, {"params": plain, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=optim["lr"], betas=tuple(optim["betas"]))
+
+
+class _Run:
+    """State of one training run (one per process)."""
+
+    def __init__(self, config: dict[str, Any], resume: str | None) -> None:
+        self.config = config
+        t = config["train"]
+        if t["threads"]:
+            torch.set_num_threads(int(t["threads"]))
+        self.info, self.device = dist_utils.setup(t["device"])
+        self.out = Path(config["out"])
+        self.model_config = model_config(config)
+        self.ks = [int(k) for k in t["metrics_k"]]
+        names = {n for k in self.ks for n in ArgoverseAccumulator(k=k).compute().as_dict()}
+        names |= {f"cv/{n}" for n in names}
+        if t["best_metric"] not in names:
+            raise ConfigError(f"train.best_metric={t['best_metric']!r} is not reported; choose one of {sorted(names)}")
+        path = resolve_resume(resume, self.out)
+        if resume == "auto" and path is None and self.info.is_main:
+            print(f"--resume auto: no {self.out / 'last.pt'} yet, starting a new run", file=sys.stderr)
+        self.checkpoint = load_checkpoint(path) if path is not None else None
+        if self.checkpoint is not None:
+            diff = config_diff(self.model_config, self.checkpoint.config)
+            if diff:
+                raise CheckpointError(f"cannot resume {path}: its model config differs in {', '.join(diff)}")
+            _warn_config_changes(self.checkpoint.train_config, config, path)
+        self.resume_path = path
+
+    # ----------------------------------------------------------------------------------------------- setup
+    def prepare(self) -> None:
+        cfg, info = self.config, self.info
+        progress = cfg["log"]["progress"] and info.is_main
+        if info.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "config.yaml").write_text(dump(cfg))
+            self.splits = prepare_splits(cfg["data"], self.model_config, self.out, is_main=True, progress=progress)
+        dist_utils.barrier()
+        if not info.is_main:
+            self.splits = prepare_splits(cfg["data"], self.model_config, self.out, is_main=False, progress=False)
+        t = cfg["train"]
+        self.sampler = EpochBatches(
+            len(self.splits.train),
+            t["batch_size"],
+            seed=t["seed"],
+            rank=info.rank,
+            world_size=info.world_size,
+            drop_last=t["drop_last"],
+            groups=self.splits.train_groups,
+            window=cfg["data"]["cache_shards"],
+        )
+        self.val = val_batches(len(self.splits.val), t["val_batch_size"] or t["batch_size"], info.rank, info.world_size)
+        per_epoch = self.sampler.num_batches
+        total = per_epoch * t["epochs"]
+        self.total_steps = min(total, t["max_steps"]) if t["max_steps"] else total
+        torch.manual_seed(t["seed"])
+        self.model = FiMModel(self.model_config).to(self.device)
+        self.optimizer = _optimizer(self.model, cfg["optim"])
+        factor = lr_factor(cfg["optim"], total_steps=self.total_steps, steps_per_epoch=per_epoch)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, factor)
+        self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
+        self.best: float | None = None
+        self.metrics: dict[str, float] = {}
+        if self.checkpoint is not None:
+            self._restore(self.checkpoint)
+        self.ddp: nn.Module = self.model
+        if info.distributed:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.ddp = nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
+        self.logger = RunLogger(
+            self.out,
+            csv_on=cfg["log"]["csv"],
+            tensorboard=cfg["log"]["tensorboard"],
+            enabled=info.is_main,
+            resume_step=None if self.checkpoint is None else self.step,
+        )
+
+    def _restore(self, ck: Checkpoint) -> None:
+        self.model.load_state_dict(ck.model_state)
+        if ck.optimizer_state is not None:
+            self.optimizer.load_state_dict(ck.optimizer_state)
+        if ck.scheduler_state is not None:
+            self.scheduler.load_state_dict(ck.scheduler_state)
+        restore_rng(ck.rng_state)
+        data = ck.data_state or {}
+        self.step, self.epoch = ck.step, int(data.get("epoch", ck.epoch))
+        self.batch_in_epoch = int(data.get("batch", 0))
+        self.skipped = int(data.get("skipped", 0))
+        self.best = data.get("best")
+        self.metrics = dict(ck.metrics or {})
+        if data.get("world_size", self.info.world_size) != self.info.world_size:
+            warnings.warn(
+                "resuming with another number of ranks: the data order is not an exact continuation", stacklevel=2
+            )
+
+    # ----------------------------------------------------------------------------------------- checkpoints
+    def _save(self, name: str) -> None:
+        if not self.info.is_main:
+            return
+        epoch, batch = self.epoch, self.batch_in_epoch
+        if batch >= self.sampler.num_batches:
+            epoch, batch = epoch + 1, 0
+        t = self.config["train"]
+        ck = Checkpoint(
+            config=self.model_config,
+            model_state=self.model.state_dict(),
+            step=self.step,
+            epoch=epoch,
+            optimizer_state=self.optimizer.state_dict(),
+            scheduler_state=self.scheduler.state_dict(),
+            rng_state=capture_rng(),
+            data_state={
+                "epoch": epoch,
+                "batch": batch,
+                "seed": t["seed"],
+                "batch_size": t["batch_size"],
+                "world_size": self.info.world_size,
+                "steps_per_epoch": self.sampler.num_batches,
+                "best": self.best,
+                "skipped": self.skipped,
+            },
+            train_config=self.config,
+            metrics=self.metrics or None,
+        )
+        save_checkpoint(self.out / name, ck)
+
+    # ------------------------------------------------------------------------------------------ validation
+    def _validate(self) -> None:
+        loader = build_loader(self.splits.val, self.val, num_workers=self.config["train"]["num_workers"])
+        self.metrics = validate(self.model, loader, self.device, self.ks)
+        self.logger.validation(self.step, self.epoch, self.metrics)
+        t = self.config["train"]
+        value = self.metrics[t["best_metric"]]
+        sign = 1.0 if t["best_mode"] == "min" else -1.0
+        if math.isfinite(value) and (self.best is None or sign * value < sign * self.best):
+            self.best = value
+            self._save("best.pt")
+        if self.info.is_main:
+            shown = {k: round(v, 4) for k, v in self.metrics.items() if not k.endswith(("count", "excluded"))}
+            tqdm.write(f"step {self.step} validation: {shown}", file=sys.stderr)
+
+    # ------------------------------------------------------------------------------------------------ steps
+    def _train_step(self, batch: Any) -> dict[str, Any]:
+        t = self.config["train"]
+        seed = step_seed(t["seed"], self.step, self.info.rank)
+        torch.manual_seed(seed)
+        generator = torch.Generator(device=self.device).manual_seed(seed)
+        batch = batch.to(self.device)
+        self.optimizer.zero_grad(set_to_none=True)
+        out = self.ddp(batch, generator=generator)
+        losses = self.model.loss(batch, out)
+        terms = torch.stack([getattr(losses, n).detach().float() for n in LOSS_TERMS])
+        bad = (~torch.isfinite(terms)).any().float()[None]
+        reduced = dist_utils.sum_across(torch.cat([torch.nan_to_num(terms, nan=0.0, posinf=0.0), bad]))
+        values = {n: float(v) for n, v in zip(LOSS_TERMS, reduced[:-1] / self.info.world_size, strict=True)}
+        if float(reduced[-1]) > 0:
+            raw = {n: float(v) for n, v in zip(LOSS_TERMS, terms, strict=True)}
+            return self._non_finite(f"loss is not finite ({raw})", values)
+        losses.total.backward()
+        clip = self.config["optim"]["grad_clip"]
+        params = [p for p in self.model.parameters() if p.grad is not None]
+        norm = torch.nn.utils.clip_grad_norm_(params, clip if clip > 0 else float("inf"))
+        if not math.isfinite(float(norm)):
+            return self._non_finite(f"gradient norm is {float(norm)}", values)
+        self.optimizer.step()
+        return {**values, "grad_norm": float(norm)}
+
+    def _non_finite(self, what: str, values: dict[str, Any]) -> dict[str, Any]:
+        t = self.config["train"]
+        self.optimizer.zero_grad(set_to_none=True)
+        if t["nan_policy"] == "error":
+            raise NonFiniteLossError(
+                f"step {self.step}: {what}; stopping (the last checkpoint is {self.out / 'last.pt'}; set "
+                "train.nan_policy=skip to skip such steps)"
+            )
+        self.skipped += 1
+        if self.skipped > t["max_skipped"]:
+            raise NonFiniteLossError(f"step {self.step}: {what}; {self.skipped} steps skipped > train.max_skipped")
+        return {**values, "grad_norm": ""}
+
+    def fit(self) -> TrainResult:
+        cfg, t = self.config, self.config["train"]
+        start = time.perf_counter()
+        bar = tqdm(
+            total=self.total_steps,
+            initial=self.step,
+            desc="train",
+            unit="step",
+            disable=not (cfg["log"]["progress"] and self.info.is_main),
+            dynamic_ncols=True,
+        )
+        last_eval = self.step if self.metrics else -1
+        while self.step < self.total_steps:
+            batches = self.sampler.batches(self.epoch, self.batch_in_epoch)
+            loader = build_loader(self.splits.train, batches, num_workers=t["num_workers"])
+            tick = time.perf_counter()
+            for batch in loader:
+                size = len(batch) * self.info.world_size
+                lr = self.optimizer.param_groups[0]["lr"]
+                row = self._train_step(batch)
+                with warnings.catch_warnings():  # a skipped (non-finite) step leaves optimizer.step() out
+                    warnings.simplefilter("ignore", UserWarning)
+                    self.scheduler.step()
+                self.step += 1
+                self.batch_in_epoch += 1
+                now = time.perf_counter()
+                rate = size / max(now - tick, 1e-9)
+                tick = now
+                if self.step % cfg["log"]["every"] == 0 or self.step == self.total_steps:
+                    full = {"step": self.step, "epoch": self.epoch, "lr": lr, **row, "samples_per_s": rate}
+                    self.logger.train_step({**full, "skipped": self.skipped})
+                bar.update()
+                bar.set_postfix(
+                    {k: f"{row[k]:.3f}" for k in ("total", "irl", "reg_refined", "cls")} | {"samples/s": f"{rate:.1f}"}
+                )
+                end_of_epoch = self.batch_in_epoch >= self.sampler.num_batches
+                done = self.step >= self.total_steps
+                due = t["eval_every"] and self.step % t["eval_every"] == 0
+                if due or (end_of_epoch and not t["eval_every"]) or done:
+                    self._validate()
+                    last_eval = self.step
+                if self.step % t["checkpoint_every"] == 0 or end_of_epoch or done:
+                    self._save("last.pt")
+                if done:
+                    break
+            if self.batch_in_epoch >= self.sampler.num_batches:
+                self.epoch, self.batch_in_epoch = self.epoch + 1, 0
+        bar.close()
+        if last_eval != self.step:
+            self._validate()
+            self._save("last.pt")
+        self.logger.close()
+        result = TrainResult(
+            out=str(self.out),
+            step=self.step,
+            epoch=self.epoch,
+            seconds=time.perf_counter() - start,
+            metrics=self.metrics,
+            best=self.best,
+            skipped=self.skipped,
+            train_samples=len(self.splits.train),
+            val_samples=len(self.splits.val),
+            param_hash=parameter_hash(self.model),
+        )
+        if self.info.is_main:
+            (self.out / "summary.json").write_text(json.dumps(result.__dict__, indent=1))
+        return result
+
+
+def train(config: dict[str, Any], *, resume: str | None = None) -> TrainResult:
+    """Train FiM with a resolved config (see :func:`fim_predictor.training.config.load_config`).
+
+    Args:
+        config: The resolved training config.
+        resume: None (a new run; an existing ``last.pt`` in the run folder is overwritten), ``"auto"`` (continue
+            from ``<out>/last.pt`` if it exists) or a checkpoint path.
+
+    Returns:
+        The :class:`TrainResult` (on every rank; only rank 0 writes files).
+
+    Raises:
+        ConfigError, CheckpointError, EmptySplitError, NonFiniteLossError, ValueError: With a clear message.
+    """
+    try:
+        run = _Run(config, resume)
+        run.prepare()
+        return run.fit()
+    finally:
+        dist_utils.cleanup()

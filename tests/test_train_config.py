@@ -1,0 +1,187 @@
+"""Training configs (YAML + overrides + validation), schedules, the deterministic batch order, the CLI front."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from test_model_support import one_torch_thread  # noqa: F401 (autouse fixture)
+
+from fim_predictor.cli import main as fim_main
+from fim_predictor.training.config import ConfigError, load_config, model_config, parse_value
+from fim_predictor.training.data import EmptySplitError, EpochBatches
+from fim_predictor.training.schedule import lr_factor
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIGS = REPO / "configs"
+
+TINY_MODEL = {
+    "preset": "highway",
+    "hidden_size": 32,
+    "history_steps": 10,
+    "future_steps": 8,
+    "ogm_steps": 3,
+    "encoder": {"agent_scales": 2, "agent_blocks": 1, "map_layers": 2, "context_layers": 1, "dropout": 0.1},
+    "grid": {"height": 12, "width": 12, "resolution": 2.0, "plan_horizon": 8},
+    "qirl": {"num_rollouts_train": 16, "num_rollouts_eval": 24, "reward_layers": 2},
+    "ogm": {"base_channels": 8, "levels": 2},
+    "decoder": {"num_modes": 3, "head": "mlp", "mamba_layers": 1, "mamba_state": 4},
+}
+
+
+def tiny_yaml(path: Path, out: Path, cache: Path, **train: object) -> Path:
+    """A tiny highway-env training config (12 x 12 grid, K = 3, 24 train / 8 val scenes) written to ``path``."""
+    import yaml
+
+    config = {
+        "out": str(out),
+        "model": TINY_MODEL,
+        "data": {
+            "sample": {"max_agents": 6, "max_lanes": 12},
+            "highway": {
+                "env_ids": ["highway-v0"],
+                "train_scenes": 24,
+                "val_scenes": 8,
+                "episode_seconds": 8.0,
+                "cache": str(cache),
+            },
+        },
+        "optim": {"warmup_steps": 2},
+        "train": {
+            "epochs": 2,
+            "batch_size": 4,
+            "checkpoint_every": 2,
+            "metrics_k": [3],
+            "best_metric": "brier-minFDE_3",
+            "threads": 1,
+            **train,
+        },
+        "log": {"progress": False, "tensorboard": False},
+    }
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+@pytest.mark.parametrize("name", ["highway", "av2", "nuscenes"])
+def test_shipped_configs_resolve(name: str) -> None:
+    config = load_config(CONFIGS / f"{name}.yaml")
+    model = model_config(config)
+    assert model.data_preset == name
+    assert config["train"]["best_metric"].endswith(str(config["train"]["metrics_k"][-1]))
+    assert "python -m fim_predictor" in (CONFIGS / f"{name}.yaml").read_text().split("\nout:")[0]
+
+
+def test_overrides_use_yaml_semantics() -> None:
+    config = load_config(
+        CONFIGS / "highway.yaml",
+        [
+            "log.tensorboard=false",
+            "log.csv=no",
+            "optim.lr=3e-4",
+            "optim.weight_decay=0",
+            "train.epochs=3",
+            "model.grid.height=48",
+            "model.decoder.head=mlp",
+            "data.highway.env_ids=[highway-v0, merge-v0]",
+            "train.max_steps=null",
+        ],
+    )
+    assert config["log"]["tensorboard"] is False and config["log"]["csv"] is False
+    assert config["optim"]["lr"] == pytest.approx(3e-4) and isinstance(config["optim"]["weight_decay"], float)
+    assert config["train"]["epochs"] == 3
+    assert config["data"]["highway"]["env_ids"] == ["highway-v0", "merge-v0"]
+    model = model_config(config)
+    assert model.grid.height == 48 and model.grid.agent_cell == (12, 16) and model.decoder.head == "mlp"
+    assert parse_value("1e-3") == pytest.approx(1e-3) and parse_value("true") is True and parse_value("x") == "x"
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("train.epoch=3", r"unknown config key 'train.epoch'; valid keys here: .*train.epochs"),
+        ("optimizer.lr=1", r"unknown config key 'optimizer'; valid keys here: .*optim"),
+        ("model.grid.heigth=3", r"unknown config key 'model.grid.heigth'.*height"),
+        ("model.hiden_size=3", r"unknown config key 'model.hiden_size'"),
+        ("log.csv=maybe", "log.csv must be true or false"),
+        ("train.batch_size=two", "train.batch_size must be an integer"),
+        ("optim.schedule=linear", "optim.schedule must be one of"),
+        ("train.best_metric=minFDE_6", None),  # resolvable; checked against the reported metrics by the trainer
+        ("train", "must look like key=value"),
+        ("model.hidden_size=30", "hidden_size"),
+    ],
+)
+def test_bad_keys_and_values(override: str, message: str | None) -> None:
+    if message is None:
+        load_config(CONFIGS / "highway.yaml", [override])
+        return
+    with pytest.raises(ConfigError, match=message):
+        load_config(CONFIGS / "highway.yaml", [override])
+
+
+def test_bad_yaml_file(tmp_path) -> None:
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "none.yaml")
+    (tmp_path / "bad.yaml").write_text("train: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(tmp_path / "bad.yaml")
+    (tmp_path / "unknown.yaml").write_text("trian: {epochs: 2}\n")
+    with pytest.raises(ConfigError, match="unknown config key 'trian'"):
+        load_config(tmp_path / "unknown.yaml")
+    (tmp_path / "shards.yaml").write_text("data: {source: shards, train: x}\n")
+    with pytest.raises(ConfigError, match="needs data.val"):
+        load_config(tmp_path / "shards.yaml")
+
+
+def test_schedules() -> None:
+    base = load_config(None)["optim"]
+    cosine = lr_factor({**base, "warmup_steps": 10, "min_lr_ratio": 0.1}, total_steps=110, steps_per_epoch=11)
+    assert cosine(0) == pytest.approx(0.1) and cosine(9) == pytest.approx(1.0) and cosine(10) == pytest.approx(1.0)
+    assert cosine(60) == pytest.approx(0.55) and cosine(110) == pytest.approx(0.1)
+    assert all(cosine(s) >= cosine(s + 1) for s in range(10, 110))
+    piece = lr_factor(
+        {**base, "schedule": "piecewise", "piecewise_epochs": [0, 1, 3], "piecewise_factors": [0.1, 1.0, 0.5]},
+        total_steps=40,
+        steps_per_epoch=10,
+    )
+    assert [piece(s) for s in (0, 5, 10, 20, 30, 99)] == pytest.approx([0.1, 0.55, 1.0, 0.75, 0.5, 0.5])
+    const = lr_factor({**base, "schedule": "constant", "warmup_steps": 0}, total_steps=5, steps_per_epoch=5)
+    assert const(0) == const(4) == 1.0
+
+
+def test_epoch_batches_are_deterministic_and_resumable() -> None:
+    a = EpochBatches(23, 4, seed=7)
+    assert a.num_batches == 6
+    assert a.batches(0) == EpochBatches(23, 4, seed=7).batches(0)
+    assert a.batches(0) != a.batches(1)
+    assert a.batches(1, start=2) == a.batches(1)[2:]
+    assert sorted(i for b in a.batches(0) for i in b) == list(range(23))
+    r0, r1 = (EpochBatches(23, 4, seed=7, rank=r, world_size=2) for r in (0, 1))
+    assert r0.num_batches == r1.num_batches == 3
+    seen = [i for b in r0.batches(0) + r1.batches(0) for i in b]
+    assert set(seen) == set(range(23)) and len(seen) == 24  # padded by one, like DistributedSampler
+    grouped = EpochBatches(20, 5, seed=1, groups=[5, 5, 5, 5], window=2)
+    order = grouped.order(0).tolist()
+    assert sorted(order) == list(range(20))
+    assert len({i // 5 for i in order[:10]}) == 2  # a window holds 2 shards
+    with pytest.raises(EmptySplitError, match="not one batch"):
+        EpochBatches(3, 4, seed=0, drop_last=True)
+
+
+def test_cli_help_and_errors(capsys) -> None:
+    with pytest.raises(SystemExit) as info:
+        fim_main(["train", "--help"])
+    assert info.value.code == 0
+    assert "--resume" in capsys.readouterr().out
+    assert fim_main(["train", "--config", str(CONFIGS / "highway.yaml"), "--set", "train.foo=1"]) == 2
+    assert "unknown config key 'train.foo'" in capsys.readouterr().err
+    assert fim_main(["train", "--config", str(CONFIGS / "highway.yaml"), "--print-config", "--out", "r/x"]) == 0
+    assert "out: r/x" in capsys.readouterr().out
+
+
+def test_module_entry_point_help() -> None:
+    run = subprocess.run(
+        [sys.executable, "-m", "fim_predictor.train", "--help"], capture_output=True, text=True, timeout=120, cwd=REPO
+    )
+    assert run.returncode == 0 and "--set" in run.stdout and "torchrun" in run.stdout
