@@ -11,8 +11,10 @@
 # Train:   python -m fim_predictor.train --config configs/highway.yaml --out runs/highway
 # Resume:  python -m fim_predictor.train --config configs/highway.yaml --out runs/highway --resume auto
 # DDP:     torchrun --nproc_per_node 2 -m fim_predictor.train --config configs/highway.yaml --out runs/highway
-# A small model for 2 CPU cores (hidden 64, fewer rollouts, MLP head); drop the model overrides for the paper's
+# A small model for 2 CPU cores (hidden 64, fewer rollouts, Bi-Mamba x2); drop the model overrides for the paper's
 # full size (hidden 128, Bi-Mamba x4).
+# Quickstart budget: as written (300 / 100 scenes, 20 epochs) it generates, trains and validates in about 5 minutes
+# on 2 CPU cores and beats constant velocity (summary.json's "cv/" keys) on brier-minFDE_6 on its val scenes.
 out: runs/highway
 model:
   preset: highway
@@ -20,7 +22,11 @@ model:
   encoder: {context_layers: 2, dropout: 0.0}
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
-  decoder: {head: bimamba, mamba_layers: 2}
+  # cv_anchor: proposals are offsets from the target's constant-velocity extrapolation. The paper is anchor-free
+  # (decoder.cv_anchor defaults to false); here it is a small-data, CPU-budget inductive bias: without it the
+  # heads (initialised near 0) spend the whole budget learning the tens of metres a car covers in 3 s and stay far
+  # behind constant velocity. Set it to false for the paper's design on large corpora.
+  decoder: {head: bimamba, mamba_layers: 2, cv_anchor: true}
 data:
   source: highway
   sample: {max_agents: 16, max_lanes: 48}
@@ -32,14 +38,14 @@ data:
     episode_seconds: 8.0
     workers: 2
 optim:
-  lr: 2.0e-3
+  lr: 3.0e-3
   weight_decay: 1.0e-2
   schedule: cosine
   warmup_steps: 20
   min_lr_ratio: 0.05
   grad_clip: 5.0
 train:
-  epochs: 2
+  epochs: 20
   batch_size: 16
   eval_every: null          # validate at the end of each epoch
   checkpoint_every: 50

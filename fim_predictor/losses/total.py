@@ -6,6 +6,7 @@ from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING
 
 import torch
+import torch.nn.functional as F
 
 from fim_predictor.losses.classification import max_margin_loss
 from fim_predictor.losses.focal import sigmoid_focal_loss
@@ -27,7 +28,7 @@ class FiMLoss:
         ogm: Focal BCE of the occupancy logits.
         reg_proposal: WTA Huber of the K proposals.
         reg_refined: WTA Huber of the refined trajectories (same winner as the proposals, QCNet).
-        cls: Max-margin classification.
+        cls: Max-margin classification (+ ``loss.cls_ce_weight`` x cross-entropy on the winner).
     """
 
     total: torch.Tensor
@@ -48,7 +49,7 @@ def fim_loss(output: FiMOutput, batch: Batch, config: FiMConfig) -> FiMLoss:
     Regression: the winner among the K proposals (``loss.winner``: endpoint or average error) supervises both
     the proposals and, with refinement, the refined trajectories (QCNet). Classification: LaneGCN max-margin
     on ``probabilities`` (or ``logits``) with the winner and gaps from the detached endpoint errors of the final
-    trajectories.
+    trajectories, plus ``loss.cls_ce_weight`` times the cross-entropy of the logits on that winner.
 
     Args:
         output: The forward pass.
@@ -70,6 +71,8 @@ def fim_loss(output: FiMOutput, batch: Batch, config: FiMConfig) -> FiMLoss:
     scores = output.probabilities if lc.cls_on == "probabilities" else output.logits  # [B, K]
     errors = endpoint_errors(output.trajectories.detach(), target, mask)  # [B, K]
     cls = max_margin_loss(scores, errors, threshold=lc.cls_threshold, min_gap=lc.cls_min_gap, margin=lc.cls_margin)
+    if lc.cls_ce_weight > 0:  # NLL of the final trajectories' winner, a gradient on every sample
+        cls = cls + lc.cls_ce_weight * F.cross_entropy(output.logits, errors.argmin(dim=1))
     irl = zero
     if output.irl_nll is not None:
         irl = output.irl_nll.mean()

@@ -178,6 +178,14 @@ class DecoderConfig:
         proposal_context_attention: Proposal queries also cross-attend to the context tokens (always on for
             ``reasoner="none"``, where it is their only input).
         kmeans_iterations: Lloyd iterations of the clustering (fixed, deterministic).
+        cv_anchor: Regress the proposals as offsets from the target's constant-velocity extrapolation
+            (:func:`fim_predictor.baselines.constant_velocity`, from the target's last velocity in the batch)
+            instead of from the origin. Off by default (the paper's anchor-free design); an inductive bias for
+            small data and short CPU budgets, where the heads, initialised near 0, otherwise spend most of the
+            training learning the tens of metres a vehicle covers in 3 s.
+        output_scale: Metres per unit of the proposal regression head's output (1.0 = raw metres, the heads
+            initialised near 0); e.g. 10.0 predicts in units of 10 m, which reaches the tens of metres of a
+            3 s highway future in fewer steps.
         future_steps: Derived, ``Tf`` = ``FiMConfig.future_steps``.
     """
 
@@ -191,6 +199,8 @@ class DecoderConfig:
     refine_layers: int = 1
     proposal_context_attention: bool = True
     kmeans_iterations: int = 10
+    cv_anchor: bool = False
+    output_scale: float = 1.0
     future_steps: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
@@ -202,6 +212,8 @@ class DecoderConfig:
             raise ValueError("mamba_layers and mamba_state must be >= 1")
         if self.num_proposal_queries is not None and self.num_proposal_queries < 1:
             raise ValueError("num_proposal_queries must be >= 1")
+        if not self.output_scale > 0:
+            raise ValueError(f"output_scale must be > 0, got {self.output_scale}")
         if self.kmeans_iterations < 0 or self.refine_layers < 0:
             raise ValueError("kmeans_iterations and refine_layers must be >= 0")
 
@@ -221,6 +233,10 @@ class LossConfig:
         cls_min_gap: ... over modes whose endpoint error exceeds the winner's by more than this (0.2 m).
         cls_margin: Margin on the scores (0.2).
         cls_on: Scores the margin applies to: ``"probabilities"`` (softmax, SIMPL) or ``"logits"`` (LaneGCN).
+        cls_ce_weight: Weight of an extra cross-entropy (NLL of the softmax) on the winner of the final
+            trajectories (smallest endpoint error), added to ``L_CLS`` (0.0 = off, max-margin only, as in the
+            paper). Unlike the max-margin it has a gradient on every sample, also while no winner is within
+            ``cls_threshold`` (early training, small data), so the probabilities do not stay uniform.
         focal_alpha: Focal loss ``alpha`` (0.25).
         focal_gamma: Focal loss ``gamma`` (2.0).
         focal_normalization: ``"positives"`` (sum / number of occupied cells, RetinaNet) or ``"mean"``
@@ -236,6 +252,7 @@ class LossConfig:
     cls_min_gap: float = 0.2
     cls_margin: float = 0.2
     cls_on: Literal["probabilities", "logits"] = "probabilities"
+    cls_ce_weight: float = 0.0
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     focal_normalization: Literal["positives", "mean"] = "positives"
@@ -247,7 +264,7 @@ class LossConfig:
             raise ValueError(f"cls_on must be 'probabilities' or 'logits', got {self.cls_on!r}")
         if self.focal_normalization not in ("positives", "mean"):
             raise ValueError(f"focal_normalization must be 'positives' or 'mean', got {self.focal_normalization!r}")
-        if min(self.ogm_weight, self.reg_weight, self.cls_weight) < 0:
+        if min(self.ogm_weight, self.reg_weight, self.cls_weight, self.cls_ce_weight) < 0:
             raise ValueError("loss weights must be >= 0")
 
 

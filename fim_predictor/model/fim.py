@@ -53,6 +53,14 @@ def check_batch(batch: Batch, config: FiMConfig) -> None:
     config.validate_batch(batch)
 
 
+def cv_anchor(batch: Batch) -> torch.Tensor:
+    """``[B, Tf, 2]`` constant-velocity extrapolation of each target (``decoder.cv_anchor``; no gradient)."""
+    from fim_predictor.baselines import constant_velocity
+
+    with torch.no_grad():
+        return constant_velocity(batch, num_modes=1)[0][:, 0]  # [B, Tf, 2]
+
+
 class FiMModel(nn.Module):
     """The FiM network ("Foresight in Motion"), every ablation switch in :class:`FiMConfig`.
 
@@ -153,6 +161,8 @@ class FiMModel(nn.Module):
             reasoning = self.cross_attention(grid_tokens)
         proposals = self.proposal_decoder(context, reasoning)  # trajectories [B, L, Tf, 2], features [B, L, C]
         all_props = proposals.trajectories  # [B, L, Tf, 2]
+        if cfg.decoder.cv_anchor:  # offsets from the target's constant-velocity extrapolation
+            all_props = all_props + cv_anchor(batch).to(all_props.dtype)[:, None]  # [B, L, Tf, 2]
         b, n, tf, _ = all_props.shape
         clusters = kmeans(
             all_props.reshape(b, n, tf * 2), cfg.decoder.num_modes, iterations=cfg.decoder.kmeans_iterations

@@ -48,7 +48,7 @@ class ProposalDecoder(nn.Module):
     differs between training and evaluation) plus the max-pool of its GRT's ``e``, so each query is anchored
     on nothing but its own GRT; without reasoning (``reasoner="none"``) a learnable ``[L, C]`` query. It
     cross-attends to the context (``proposal_context_attention``; always for ``none``), then to its own GRT's
-    fused tokens; an MLP regresses ``[Tf, 2]``.
+    fused tokens; an MLP regresses ``[Tf, 2]`` (times ``decoder.output_scale`` metres).
 
     Args:
         decoder: Decoder settings.
@@ -71,6 +71,7 @@ class ProposalDecoder(nn.Module):
     ) -> None:
         super().__init__()
         self.future_steps = decoder.future_steps
+        self.output_scale = decoder.output_scale
         self.has_reasoning = reasoning_steps > 0
         if self.has_reasoning:
             self.token_mlp = mlp(hidden, hidden, hidden)
@@ -127,5 +128,5 @@ class ProposalDecoder(nn.Module):
         if fused is not None:
             s = fused.shape[2]
             query = self.read(query.reshape(b * n, 1, c), fused.reshape(b * n, s, c)).view(b, n, c)  # [B, L, C]
-        trajectories = self.head(query).view(b, n, self.future_steps, 2)  # [B, L, Tf, 2]
+        trajectories = self.head(query).view(b, n, self.future_steps, 2) * self.output_scale  # [B, L, Tf, 2]
         return Proposals(trajectories=trajectories, features=query)
