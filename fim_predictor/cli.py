@@ -9,6 +9,7 @@ import argparse
 import sys
 
 _COMMANDS = {
+    "quickstart": ("fim_predictor.quickstart", "train a small FiM on highway-env, evaluate vs constant velocity, draw"),
     "demo": ("fim_predictor.demo", "generate highway-env scenes, read the real samples, save a picture"),
     "data": ("fim_predictor.data.cli", "build datasets into shards / inspect them"),
     "train": ("fim_predictor.train", "train FiM from a YAML config (configs/*.yaml); torchrun for DDP"),
@@ -23,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="fim",
         description="FiM toolkit commands.",
-        epilog="\n".join(f"  {name:<10}{help_}" for name, (_, help_) in _COMMANDS.items()),
+        epilog="\n".join(f"  {name:<12}{help_}" for name, (_, help_) in _COMMANDS.items()),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("command", choices=sorted(_COMMANDS), help="run `fim COMMAND --help` for its options")

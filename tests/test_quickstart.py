@@ -1,0 +1,52 @@
+import json
+
+import pytest
+
+from fim_predictor.quickstart import main as quickstart
+
+TINY = [
+    "data.highway.train_scenes=12",
+    "data.highway.val_scenes=6",
+    "data.highway.env_ids=[merge-v0]",
+    "train.epochs=1",
+    "train.batch_size=4",
+    "model.hidden_size=16",
+    "model.decoder.mamba_layers=1",
+    "log.progress=false",
+    "log.tensorboard=false",
+]
+
+
+@pytest.fixture(autouse=True)
+def _mpl(tmp_path, monkeypatch):
+    monkeypatch.setenv("MPLCONFIGDIR", str(tmp_path / "mpl"))
+
+
+def test_quickstart_trains_evaluates_and_draws(tmp_path, capsys):
+    out = tmp_path / "qs"
+    assert quickstart(["--out", str(out), "--pictures", "1", "--set", *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert (
+        "| FiM |" in printed and "| constant velocity |" in printed and "constant velocity on brier-minFDE_6" in printed
+    )
+    report = json.loads((out / "eval.json").read_text())
+    assert report["samples"] > 0 and set(report["rows"]) == {"FiM", "constant velocity"}
+    pictures = list((out / "pictures").glob("*.png"))
+    assert len(pictures) == 1 and pictures[0].read_bytes()[:4] == b"\x89PNG"
+    # a second call resumes the finished run instead of training again
+    assert quickstart(["--out", str(out), "--pictures", "0", "--set", *TINY]) == 0
+
+
+def test_quickstart_bad_override(tmp_path, capsys):
+    assert quickstart(["--out", str(tmp_path / "x"), "--set", "train.no_such_key=1"]) == 1
+    assert "no_such_key" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_quickstart_default_beats_constant_velocity(tmp_path):
+    """The README's main job as written (about 5 minutes on 2 cores)."""
+    out = tmp_path / "qs"
+    assert quickstart(["--out", str(out), "--pictures", "0", "--set", "log.progress=false"]) == 0
+    rows = json.loads((out / "eval.json").read_text())["rows"]
+    fim = rows["FiM"]["argoverse"]["brier-minFDE_6"]
+    assert fim < rows["constant velocity"]["argoverse"]["brier-minFDE_6"]
