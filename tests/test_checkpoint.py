@@ -147,3 +147,27 @@ def test_full_disk_keeps_previous_checkpoint(tmp_path, monkeypatch) -> None:
 
 def test_default_checkpoint_is_a_file_or_none() -> None:
     assert ckpt.DEFAULT_CHECKPOINT is None or ckpt.DEFAULT_CHECKPOINT.is_file()
+
+
+def test_export_keeps_only_what_inference_needs(tmp_path):
+    import torch
+    from test_model_support import tiny_config
+
+    from fim_predictor.checkpoint import Checkpoint, load_checkpoint, load_model, save_checkpoint
+    from fim_predictor.export import main as export_main
+    from fim_predictor.model import FiMModel
+
+    model = FiMModel(tiny_config())
+    optimizer = torch.optim.AdamW(model.parameters())
+    src = save_checkpoint(
+        tmp_path / "full.pt",
+        Checkpoint(config=model.config, model_state=model.state_dict(), step=7, optimizer_state=optimizer.state_dict(),
+                   rng_state={"torch": torch.get_rng_state()}, metrics={"brier-minFDE_6": 1.0}),
+    )  # fmt: skip
+    assert export_main([str(src), str(tmp_path / "slim.pt")]) == 0
+    slim = load_checkpoint(tmp_path / "slim.pt")
+    assert slim.optimizer_state is None and slim.rng_state is None and slim.step == 7 and slim.metrics
+    loaded = load_model(tmp_path / "slim.pt")
+    for name, value in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[name], value), name
+    assert export_main([str(tmp_path / "missing.pt"), str(tmp_path / "x.pt")]) == 1
