@@ -109,3 +109,46 @@ class GutterGrid:
             q = p * Wp + p
             self._shift_sum(out, x, [sign * d for d in self.offsets], q, n - q)
         return out
+
+
+class StepNeighbourSums:
+    """Neighbour sums between rows of time-major ``[T, n]`` buffers, with every slice view made up front.
+
+    Inside the solvers' time loops the per-op cost (~4 us) is comparable to the arithmetic itself at 32x32, and
+    cutting ``~10`` slice/select views per step out of the loop removes about a fifth of the time. ``src`` and
+    ``dst`` are 2-D ``[T_src, n]`` / ``[T_dst, n]`` flat gutter buffers; :meth:`__call__` computes
+    ``dst[t_dst] = neighbour_sum(src[t_src])`` exactly like :meth:`GutterGrid.neighbour_sum` (only the written
+    range of ``dst`` is touched). ``tmp`` is a ``[n]`` scratch buffer.
+    """
+
+    def __init__(self, g: GutterGrid, src: torch.Tensor, dst: torch.Tensor, tmp: torch.Tensor, sign: int = 1) -> None:
+        n, p, Wp = g.n, g.p, g.Wp
+        self.separable = g.separable
+        if g.separable:
+            q = p * Wp
+            self.first = [src[:, q + sign * d : n - q + sign * d].unbind(0) for d in g.row_offsets]
+            self.tmp_out = tmp[q : n - q]
+            self.second = [tmp[q + p + sign * d : n - q - p + sign * d] for d in g.col_offsets]
+            self.out = dst[:, q + p : n - q - p].unbind(0)
+        else:
+            q = p * Wp + p
+            self.first = [src[:, q + sign * d : n - q + sign * d].unbind(0) for d in g.offsets]
+            self.out = dst[:, q : n - q].unbind(0)
+
+    @staticmethod
+    def _sum(out: torch.Tensor, parts: list[torch.Tensor]) -> None:
+        if len(parts) == 1:
+            out.copy_(parts[0])
+            return
+        torch.add(parts[0], parts[1], out=out)
+        for x in parts[2:]:
+            out.add_(x)
+
+    def __call__(self, t_src: int, t_dst: int) -> None:
+        """``dst[t_dst] = N[src[t_src]]`` on the written range."""
+        parts = [rows[t_src] for rows in self.first]
+        if self.separable:
+            self._sum(self.tmp_out, parts)
+            self._sum(self.out[t_dst], self.second)
+        else:
+            self._sum(self.out[t_dst], parts)

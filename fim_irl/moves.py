@@ -66,7 +66,7 @@ def moves_tensor(moves: MoveSet, *, device: torch.device | str | None = None) ->
     if m.is_floating_point() or m.is_complex() or m.dtype == torch.bool:
         raise ValueError(f"moves must hold integers, got dtype {m.dtype}")
     m = m.long()
-    if torch.unique(m, dim=0).shape[0] != m.shape[0]:
+    if len({tuple(row) for row in m.tolist()}) != m.shape[0]:
         raise ValueError(f"moves must be distinct offsets, got {m.tolist()}")
     return m.to(device) if device is not None else m
 

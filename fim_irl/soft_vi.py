@@ -50,7 +50,7 @@ import torch
 
 from . import _workspace
 from ._checks import check_horizon, check_reward, check_start, check_valid
-from ._grid_ops import GutterGrid, gather_shifted, stack_neighbours
+from ._grid_ops import GutterGrid, StepNeighbourSums, gather_shifted, stack_neighbours
 from .moves import MOVES_4, MOVES_8, moves_tensor
 
 __all__ = ["SoftVIResult", "Visitation", "soft_value_iteration", "state_visitation"]
@@ -58,7 +58,12 @@ __all__ = ["SoftVIResult", "Visitation", "soft_value_iteration", "state_visitati
 NEG_INF = float("-inf")
 
 
+_KNOWN_MOVES = {MOVES_8: list(MOVES_8), MOVES_4: list(MOVES_4)}
+
+
 def _moves_list(moves) -> list[tuple[int, int]]:
+    if isinstance(moves, tuple) and moves in _KNOWN_MOVES:  # the validated defaults: skip re-validation
+        return list(_KNOWN_MOVES[moves])
     return [tuple(int(v) for v in row) for row in moves_tensor(moves).tolist()]
 
 
@@ -252,44 +257,45 @@ def _linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Li
     g = GutterGrid(B, H, W, moves)
     n, L = g.n, g.L
     R = g.pad(Rm, NEG_INF)  # [n]
-    ok = torch.isfinite(R)
-    n_ok = int(ok.sum())
+    ok = R > NEG_INF  # R holds no NaN / +inf (checked by the caller)
     r0 = R.view(B, L).amax(dim=1, keepdim=True).nan_to_num_(neginf=0.0)  # [B, 1]
     flush = _flush_threshold(dt)
     floor = math.exp(flush)
-    X = torch.sub(R.view(B, L), r0)
-    torch.nn.functional.threshold_(X, flush, NEG_INF)
-    X = X.exp_().view(n)
     Y = _workspace.empty((T + 1, n), dt, dev)  # private to the result: pooled, returned when it dies
     S = _workspace.empty((T, n), dt, dev)
+    X = Y[T]  # y_T = exp(R - r0)
+    torch.sub(R.view(B, L), r0, out=X.view(B, L))
+    torch.nn.functional.threshold_(X, flush, NEG_INF)
+    X.exp_()
     lo, hi = g.written_range()
     S[:, :lo] = 0.0
     S[:, hi:] = 0.0
     tmp = _workspace.empty((n,), dt, dev)
-    okpen = (~ok).to(dt)
-    Y[T] = X
     every = 8 if dt == torch.float32 else 64  # growth between renormalisations <= 9^every
     renorm = torch.zeros((T + 1, B, 1), dtype=dt, device=dev)  # log of the renormalisation at step t
+    nsum = StepNeighbourSums(g, Y, S, tmp)
+    Yr, Sr = Y.unbind(0), S.unbind(0)
+    # No per-step flush: values below `floor` (subnormals included) are found by one minimum over all steps at
+    # the end (and at each renormalisation), and any such reachable cell sends the solve to the log-space path.
     for t in range(T - 1, -1, -1):
-        Yt = Y[t]
-        g.neighbour_sum(Y[t + 1], S[t], tmp)
-        torch.mul(S[t], X, out=Yt)
-        torch.nn.functional.threshold_(Yt, floor, 0.0)
+        nsum(t + 1, t)
+        torch.mul(Sr[t], X, out=Yr[t])
         if (T - t) % every == 0 and t > 0:
+            Yt = Yr[t]
             mx = Yt.view(B, L).amax(dim=1, keepdim=True)
             mx = torch.where(mx > 0, mx, 1.0)
             Yt.view(B, L).div_(mx)
-            torch.nn.functional.threshold_(Yt, floor, 0.0)
             renorm[t] = mx.log()
-            if int(torch.count_nonzero(Yt)) != n_ok:  # underflow already: stop early, use the log-space path
+            if float(torch.where(ok, Yt, 1.0).amin()) < floor:  # underflow already: stop, use the log path
                 _workspace.give_back(Y, S, tmp)
                 return None
-    S += okpen
+    S += (~ok).to(dt)  # keeps D / N finite on cells that are never occupied
     # c_t = (T - t + 1) r0 + sum_{u >= t} renorm_u
     steps = torch.arange(T + 1, 0, -1, dtype=dt, device=dev)[:, None, None]
     logc = steps * r0 + renorm.flip(0).cumsum(0).flip(0)
     _workspace.give_back(tmp)
-    if int(torch.count_nonzero(Y)) != (T + 1) * n_ok:  # a reachable cell underflowed (or is a dead end)
+    low = float(torch.where(ok, Y.amin(dim=0), 1.0).amin())  # smallest y of a reachable cell over all steps
+    if not low >= floor:  # a reachable cell underflowed (or is a dead end)
         _workspace.give_back(Y, S)
         return None
     return _Linear(Y, S, logc, g)
@@ -307,19 +313,22 @@ def _linear_forward(res: SoftVIResult, start: torch.Tensor) -> torch.Tensor:
     D = torch.empty((T + 1, n), dtype=dt, device=dev)
     D[0].zero_()
     D[0][g.flat_index(torch.arange(B, device=dev), start[:, 0], start[:, 1])] = 1.0
-    G = _workspace.empty((n,), dt, dev)
-    out = _workspace.empty((n,), dt, dev)
-    tmp = _workspace.empty((n,), dt, dev)
     lo, hi = g.written_range()
-    out[:lo] = 0.0
-    out[hi:] = 0.0
+    D[1:, :lo] = 0.0
+    D[1:, hi:] = 0.0
+    G = _workspace.empty((1, n), dt, dev)
+    tmp = _workspace.empty((n,), dt, dev)
+    nsum = StepNeighbourSums(g, G, D, tmp, sign=-1)
+    Dr, Yr, Sr, G0 = D.unbind(0), Y.unbind(0), S.unbind(0), G[0]
     dmin = 1e-30 if dt == torch.float32 else 1e-300
     for t in range(T):
-        torch.div(D[t], S[t], out=G)
-        g.neighbour_sum(G, out, tmp, sign=-1)
-        torch.mul(out, Y[t + 1], out=D[t + 1])
-        torch.nn.functional.threshold_(D[t + 1], dmin, 0.0)  # flush probabilities < 1e-30 (no subnormals)
-    _workspace.give_back(G, out, tmp)
+        torch.div(Dr[t], Sr[t], out=G0)
+        nsum(0, t + 1)
+        Dn = Dr[t + 1]
+        Dn.mul_(Yr[t + 1])
+        if t % 4 == 3 or t == T - 1:  # flush probabilities < 1e-30: no subnormals piling up at the frontier
+            torch.nn.functional.threshold_(Dn, dmin, 0.0)
+    _workspace.give_back(G, tmp)
     return g.interior(D)
 
 
@@ -477,7 +486,7 @@ def soft_value_iteration(
         V = _autograd_solve(Rm, T, mv)
     else:
         with torch.no_grad():
-            Rm = torch.where(vmask, reward.detach(), torch.full_like(reward, NEG_INF))
+            Rm = reward.detach() if valid is None else torch.where(vmask, reward.detach(), NEG_INF)
             if solver != "log":
                 linear = _linear_solve(Rm, T, mv)
                 if linear is None and solver == "linear":
