@@ -84,12 +84,13 @@ class _Linear:
     they must never be handed out (everything public is computed from them into new tensors).
     """
 
-    __slots__ = ("y", "s", "logc", "geom", "__weakref__")
+    __slots__ = ("y", "s", "logc", "rescale", "geom", "__weakref__")
 
-    def __init__(self, y: torch.Tensor, s: torch.Tensor, logc: torch.Tensor, geom: GutterGrid) -> None:
+    def __init__(self, y: torch.Tensor, s: torch.Tensor, logc: torch.Tensor, rescale: dict, geom: GutterGrid) -> None:
         self.y = y  # [T+1, n]: exp(V_t - c_t), 0 on blocked / -inf / gutter cells
         self.s = s  # [T, n]: N_t = neighbour sum of y[t+1] (+1 where R = -inf / gutter: keeps D / N finite)
         self.logc = logc  # [T+1, B, 1]: per-scene scales c_t
+        self.rescale = rescale  # {t: [B, 1]}: y_t = exp(R - r0) * N_t / rescale[t] at renormalised steps
         self.geom = geom
         _workspace.give_back_when_dead(self, y, s)
 
@@ -273,6 +274,7 @@ def _linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Li
     tmp = _workspace.empty((n,), dt, dev)
     every = 8 if dt == torch.float32 else 64  # growth between renormalisations <= 9^every
     renorm = torch.zeros((T + 1, B, 1), dtype=dt, device=dev)  # log of the renormalisation at step t
+    rescale = {}
     nsum = StepNeighbourSums(g, Y, S, tmp)
     Yr, Sr = Y.unbind(0), S.unbind(0)
     # No per-step flush: values below `floor` (subnormals included) are found by one minimum over all steps at
@@ -285,6 +287,7 @@ def _linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Li
             mx = Yt.view(B, L).amax(dim=1, keepdim=True)
             mx = torch.where(mx > 0, mx, 1.0)
             Yt.view(B, L).div_(mx)
+            rescale[t] = mx
             renorm[t] = mx.log()
             if float(torch.where(ok, Yt, 1.0).amin()) < floor:  # underflow already: stop, use the log path
                 _workspace.give_back(Y, S, tmp)
@@ -298,37 +301,47 @@ def _linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Li
     if not low >= floor:  # a reachable cell underflowed (or is a dead end)
         _workspace.give_back(Y, S)
         return None
-    return _Linear(Y, S, logc, g)
+    return _Linear(Y, S, logc, rescale, g)
 
 
 def _linear_forward(res: SoftVIResult, start: torch.Tensor) -> torch.Tensor:
-    """Forward pass of the linear solver: ``D_{t+1} = y_{t+1} * N^T[D_t / N_t]``; ``[T + 1, B, H, W]`` view."""
+    """Forward pass of the linear solver; ``D`` time-major ``[T + 1, B, H, W]`` (a view).
+
+    ``D_{t+1} = y_{t+1} * N^T[D_t / N_t]``. Since ``y_t = X * N_t / m_t`` (``X = exp(R - r0)``, ``m_t`` the
+    renormalisation, 1 on most steps), ``G_t = D_t / N_t`` obeys ``G_{t+1} = X * N^T[G_t] / m_{t+1}``: one
+    neighbour sum and one multiply per step, no division, and ``D_t = G_t * N_t`` for all ``t < T`` in one
+    operation at the end (``D_T = G_T``). ``G_t <= 1 / N_t <= exp(85)`` on reachable cells (float32), so it
+    cannot overflow.
+    """
     B, H, W = res.shape
     T = res.horizon
     lin = res._linear
     g = lin.geom
     Y, S = lin.y, lin.s
     dt, dev = Y.dtype, Y.device
-    n = g.n
-    D = torch.empty((T + 1, n), dtype=dt, device=dev)
+    n, L = g.n, g.L
+    D = torch.empty((T + 1, n), dtype=dt, device=dev)  # holds G_t until the final multiply
     D[0].zero_()
-    D[0][g.flat_index(torch.arange(B, device=dev), start[:, 0], start[:, 1])] = 1.0
+    k0 = g.flat_index(torch.arange(B, device=dev), start[:, 0], start[:, 1])
+    D[0][k0] = S[0][k0].reciprocal()
     lo, hi = g.written_range()
     D[1:, :lo] = 0.0
     D[1:, hi:] = 0.0
-    G = _workspace.empty((1, n), dt, dev)
     tmp = _workspace.empty((n,), dt, dev)
-    nsum = StepNeighbourSums(g, G, D, tmp, sign=-1)
-    Dr, Yr, Sr, G0 = D.unbind(0), Y.unbind(0), S.unbind(0), G[0]
+    nsum = StepNeighbourSums(g, D, D, tmp, sign=-1)
+    Dr, X = D.unbind(0), Y[T]
     dmin = 1e-30 if dt == torch.float32 else 1e-300
     for t in range(T):
-        torch.div(Dr[t], Sr[t], out=G0)
-        nsum(0, t + 1)
-        Dn = Dr[t + 1]
-        Dn.mul_(Yr[t + 1])
-        if t % 4 == 3 or t == T - 1:  # flush probabilities < 1e-30: no subnormals piling up at the frontier
-            torch.nn.functional.threshold_(Dn, dmin, 0.0)
-    _workspace.give_back(G, tmp)
+        nsum(t, t + 1)
+        Gn = Dr[t + 1]
+        Gn.mul_(X)
+        m = lin.rescale.get(t + 1)
+        if m is not None:
+            Gn.view(B, L).div_(m)
+        if t % 4 == 3 or t == T - 1:  # flush values < 1e-30: no subnormals piling up at the frontier
+            torch.nn.functional.threshold_(Gn, dmin, 0.0)
+    D[:T] *= S
+    _workspace.give_back(tmp)
     return g.interior(D)
 
 
