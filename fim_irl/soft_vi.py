@@ -250,8 +250,9 @@ def _linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Li
     """Fast path: ``y_t = exp(R - r0) * N[y_{t+1}]`` in linear space, one scale per scene (no exp/log per step).
 
     ``y_t = exp(V_t - c_t)`` with ``c_t = c_{t+1} + r0`` (``r0`` = the scene's largest reward), renormalised
-    to a maximum of 1 every few steps. Values below ``exp(-85)`` (float32) would lose terms, so they are flushed
-    to 0 and counted: if any reachable cell was flushed, returns None and the caller uses the log-space solver.
+    to a maximum of 1 every few steps. Values below ``exp(-85)`` (float32) would lose precision: if any reachable
+    cell's ``y`` is below it at any step (one minimum over all steps, and one per renormalisation to stop early),
+    returns None and the caller uses the log-space solver.
     """
     B, H, W = Rm.shape
     dt, dev = Rm.dtype, Rm.device
