@@ -5,6 +5,8 @@ Examples::
     python -m fim_predictor.train --config configs/highway.yaml --out runs/highway
     python -m fim_predictor.train --config configs/highway.yaml --set train.epochs=2 log.tensorboard=false
     python -m fim_predictor.train --config configs/highway.yaml --out runs/highway --resume auto
+    python -m fim_predictor.train --config configs/bench_nuscenes.yaml --init-from fim_predictor/assets/fim_highway.pt \
+        --set data.train=data/ns_train data.val=data/ns_val
     torchrun --nproc_per_node 2 -m fim_predictor.train --config configs/av2.yaml --out runs/av2
 """
 
@@ -36,6 +38,12 @@ def make_parser() -> argparse.ArgumentParser:
         help="override config keys, values parsed as YAML (train.epochs=3 log.tensorboard=false model.grid.height=48)",
     )
     parser.add_argument("--resume", metavar="PATH|auto", help="continue from a checkpoint, or auto: <out>/last.pt")
+    parser.add_argument(
+        "--init-from",
+        metavar="PATH",
+        help="initialise the weights from another checkpoint (every tensor whose name and shape match; the rest "
+        "stay at init and are listed); sets train.init_from. Training starts at step 0 (unlike --resume)",
+    )
     parser.add_argument("--out", help="run folder (overrides the config's `out`)")
     parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     return parser
@@ -47,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     overrides = list(args.set)
     if args.out:
         overrides.append(f"out={json.dumps(args.out)}")
+    if args.init_from:
+        overrides.append(f"train.init_from={json.dumps(args.init_from)}")
     try:
         config = load_config(args.config, overrides)
     except ConfigError as error:

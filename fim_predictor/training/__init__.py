@@ -2,6 +2,7 @@
 
 from .config import DEFAULTS, ConfigError, apply_overrides, load_config, model_config, parse_value
 from .data import EmptySplitError, EpochBatches
+from .state import InitReport, init_from_checkpoint
 from .trainer import LOSS_TERMS, NonFiniteLossError, TrainResult, train
 
 __all__ = [
@@ -10,9 +11,11 @@ __all__ = [
     "ConfigError",
     "EmptySplitError",
     "EpochBatches",
+    "InitReport",
     "NonFiniteLossError",
     "TrainResult",
     "apply_overrides",
+    "init_from_checkpoint",
     "load_config",
     "model_config",
     "parse_value",

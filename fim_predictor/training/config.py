@@ -78,11 +78,13 @@ DEFAULTS: dict[str, Any] = {
         "nan_policy": "error",  # error | skip
         "max_skipped": 10,  # with nan_policy=skip: stop after this many skipped steps
         "threads": None,  # torch intra-op threads (None = torch's default)
+        "init_from": None,  # checkpoint to initialise the weights from (name + shape match; fine-tuning)
     },
     "log": {"tensorboard": True, "csv": True, "progress": True, "every": 1},
 }
 
 _NULLABLE_ANY = {"data.train", "data.val", "data.highway.cache", "train.max_steps", "train.val_batch_size"}
+_NULLABLE_STR = {"train.init_from"}
 _NULLABLE_INT = {"train.eval_every", "train.threads"}
 _CHOICES = {
     "data.source": ("highway", "shards"),
@@ -211,7 +213,11 @@ def _check(config: dict[str, Any], defaults: dict[str, Any], prefix: str) -> Non
         if isinstance(default, dict):
             _check(value, default, f"{name}.")
             continue
-        if name in _NULLABLE_ANY or (value is None and name in _NULLABLE_INT):
+        if name in _NULLABLE_ANY or (value is None and name in _NULLABLE_INT | _NULLABLE_STR):
+            continue
+        if name in _NULLABLE_STR:
+            if not isinstance(value, str) or not value.strip():
+                raise ConfigError(f"{name} must be a file path (a string) or null, got {value!r}")
             continue
         config[key] = _coerce(name, value, default)
 

@@ -11,8 +11,14 @@ Non-finite losses or gradients (``train.nan_policy``): ``error`` (default) stops
 ``skipped``) and stops once more than ``train.max_skipped`` steps were skipped. Under DDP every rank takes the
 same decision (the check is reduced over ranks before the backward pass).
 
+Warm start (``train.init_from``, ``--init-from PATH``): a new run copies every weight of another checkpoint whose
+name and shape match (:func:`~fim_predictor.training.state.init_from_checkpoint`), logs what it loaded and what
+it left at initialisation, and writes the full list to ``init_from.json``; it then trains from step 0 with its
+own optimiser and seed. A resumed run ignores ``init_from`` (its checkpoint already holds the weights).
+
 Files in the run folder (rank 0 only): ``config.yaml`` (the resolved config), ``last.pt``, ``best.pt``,
-``train_log.csv``, ``val_log.csv``, ``tensorboard/``, ``summary.json``, and for highway-env ``data/``.
+``train_log.csv``, ``val_log.csv``, ``tensorboard/``, ``summary.json``, ``init_from.json`` (warm starts), and for
+highway-env ``data/``.
 """
 
 from __future__ import annotations
@@ -40,7 +46,7 @@ from fim_predictor.training.data import EpochBatches, build_loader, prepare_spli
 from fim_predictor.training.evaluation import validate
 from fim_predictor.training.logs import RunLogger
 from fim_predictor.training.schedule import lr_factor
-from fim_predictor.training.state import capture_rng, restore_rng, step_seed
+from fim_predictor.training.state import InitReport, capture_rng, init_from_checkpoint, restore_rng, step_seed
 
 __all__ = ["LOSS_TERMS", "NonFiniteLossError", "TrainResult", "parameter_hash", "resolve_resume", "train"]
 
@@ -66,6 +72,7 @@ class TrainResult:
     train_samples: int = 0
     val_samples: int = 0
     param_hash: str = ""
+    init_from: dict[str, Any] | None = None
 
 
 def resolve_resume(resume: str | None, out: Path) -> Path | None:
@@ -153,6 +160,9 @@ class _Run:
                 raise CheckpointError(f"cannot resume {path}: its model config differs in {', '.join(diff)}")
             _warn_config_changes(self.checkpoint.train_config, config, path)
         self.resume_path = path
+        init = t["init_from"]
+        if init and self.checkpoint is None and not Path(init).is_file():  # fail before building any data
+            raise CheckpointError(f"train.init_from: {init} does not exist (expected a FiM checkpoint file)")
 
     # ----------------------------------------------------------------------------------------------- setup
     def prepare(self) -> None:
@@ -182,6 +192,14 @@ class _Run:
         self.total_steps = min(total, t["max_steps"]) if t["max_steps"] else total
         torch.manual_seed(t["seed"])
         self.model = FiMModel(self.model_config).to(self.device)
+        self.init_report: InitReport | None = None
+        if t["init_from"] and self.checkpoint is None:
+            self.init_report = init_from_checkpoint(self.model, t["init_from"])
+            if info.is_main:
+                print(self.init_report.summary(), file=sys.stderr)
+                (self.out / "init_from.json").write_text(json.dumps(self.init_report.as_dict(), indent=1))
+        elif t["init_from"] and info.is_main:
+            print(f"train.init_from={t['init_from']} ignored: resuming from {self.resume_path}", file=sys.stderr)
         self.optimizer = _optimizer(self.model, cfg["optim"])
         factor = lr_factor(cfg["optim"], total_steps=self.total_steps, steps_per_epoch=per_epoch)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, factor)
@@ -368,10 +386,19 @@ class _Run:
             train_samples=len(self.splits.train),
             val_samples=len(self.splits.val),
             param_hash=parameter_hash(self.model),
+            init_from=None if self.init_report is None else _init_summary(self.init_report),
         )
         if self.info.is_main:
             (self.out / "summary.json").write_text(json.dumps(result.__dict__, indent=1))
         return result
+
+
+def _init_summary(report: InitReport) -> dict[str, Any]:
+    """The short form of a warm start for ``summary.json`` (the full list is in ``init_from.json``)."""
+    full = report.as_dict()
+    return {k: full[k] for k in ("path", "loaded", "loaded_elements", "total_elements")} | {
+        "skipped": sorted(report.shape_mismatch) + list(report.missing)
+    }
 
 
 def train(config: dict[str, Any], *, resume: str | None = None) -> TrainResult:
