@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 from torch import nn
+from torch.profiler import record_function
 
 from fim_predictor.losses.total import FiMLoss, fim_loss
 from fim_predictor.model.agent_encoder import AgentEncoder
@@ -144,12 +145,19 @@ class FiMModel(nn.Module):
             ValueError: On NaN/inf inputs or a batch that does not match the config.
         """
         cfg = self.config
-        check_batch(batch, cfg)
-        context = self.encode(batch)  # tokens [B, N, C]
-        grid_tokens = self.grid_queries(context) if self.grid_queries is not None else None  # [B, H*W, C]
+        # record_function scopes name the stages for torch.profiler (benchmarks/model_speed.py); they cost a few
+        # microseconds each when no profiler runs and do not change any result.
+        with record_function("fim/check_batch"):
+            check_batch(batch, cfg)
+        with record_function("fim/encoders"):
+            context = self.encode(batch)  # tokens [B, N, C]
+        grid_tokens = None
+        if self.grid_queries is not None:
+            with record_function("fim/grid_cross_attention"):
+                grid_tokens = self.grid_queries(context)  # [B, H*W, C]
         num = cfg.num_proposals(self.training)
         reasoning: Reasoning | None = None
-        if self.qirl is not None:
+        if self.qirl is not None:  # scopes fim/reward_head, fim/irl_solve, fim/rollouts inside
             reasoning = self.qirl(
                 grid_tokens,
                 num_rollouts=num,
@@ -158,31 +166,40 @@ class FiMModel(nn.Module):
                 demo_length=batch.demo_length,
             )
         elif self.cross_attention is not None:
-            reasoning = self.cross_attention(grid_tokens)
-        proposals = self.proposal_decoder(context, reasoning)  # trajectories [B, L, Tf, 2], features [B, L, C]
-        all_props = proposals.trajectories  # [B, L, Tf, 2]
-        if cfg.decoder.cv_anchor:  # offsets from the target's constant-velocity extrapolation
-            all_props = all_props + cv_anchor(batch).to(all_props.dtype)[:, None]  # [B, L, Tf, 2]
-        b, n, tf, _ = all_props.shape
-        clusters = kmeans(
-            all_props.reshape(b, n, tf * 2), cfg.decoder.num_modes, iterations=cfg.decoder.kmeans_iterations
-        )
-        k = cfg.decoder.num_modes
-        centres = clusters.means.view(b, k, tf, 2)  # [B, K, Tf, 2]
-        features = clusters.average(proposals.features)  # [B, K, C]
-        fraction = clusters.sizes.to(centres.dtype) / n  # [B, K]
+            with record_function("fim/cross_attention_reasoner"):
+                reasoning = self.cross_attention(grid_tokens)
+        with record_function("fim/proposal_decoder"):
+            proposals = self.proposal_decoder(context, reasoning)  # trajectories [B, L, Tf, 2], features [B, L, C]
+        with record_function("fim/clustering"):
+            all_props = proposals.trajectories  # [B, L, Tf, 2]
+            if cfg.decoder.cv_anchor:  # offsets from the target's constant-velocity extrapolation
+                all_props = all_props + cv_anchor(batch).to(all_props.dtype)[:, None]  # [B, L, Tf, 2]
+            b, n, tf, _ = all_props.shape
+            clusters = kmeans(
+                all_props.reshape(b, n, tf * 2), cfg.decoder.num_modes, iterations=cfg.decoder.kmeans_iterations
+            )
+            k = cfg.decoder.num_modes
+            centres = clusters.means.view(b, k, tf, 2)  # [B, K, Tf, 2]
+            features = clusters.average(proposals.features)  # [B, K, C]
+            fraction = clusters.sizes.to(centres.dtype) / n  # [B, K]
         if self.mode_decoder is not None:
-            queries = self.trajectory_queries(centres, features, context)  # [B, K, Tf, C]
-            modes = self.mode_decoder(queries, fraction)  # offsets [B, K, Tf, 2], logits [B, K]
-            trajectories = centres.detach() + modes.offsets  # [B, K, Tf, 2]
-            logits = modes.logits  # [B, K]
+            with record_function("fim/refinement"):
+                queries = self.trajectory_queries(centres, features, context)  # [B, K, Tf, C]
+            with record_function("fim/mode_decoder"):  # scope fim/mamba inside
+                modes = self.mode_decoder(queries, fraction)  # offsets [B, K, Tf, 2], logits [B, K]
+                trajectories = centres.detach() + modes.offsets  # [B, K, Tf, 2]
+                logits = modes.logits  # [B, K]
         else:
-            trajectories = centres  # [B, K, Tf, 2]
-            logits = self.proposal_score_head(features, fraction)  # [B, K]
+            with record_function("fim/mode_decoder"):
+                trajectories = centres  # [B, K, Tf, 2]
+                logits = self.proposal_score_head(features, fraction)  # [B, K]
         occupancy = None
         if self.occupancy_head is not None:
-            reward = reasoning.reward if reasoning is not None else None
-            occupancy = self.occupancy_head(grid_tokens, reward, (cfg.grid.height, cfg.grid.width))  # [B, T_ogm, H, W]
+            with record_function("fim/occupancy"):
+                reward = reasoning.reward if reasoning is not None else None
+                occupancy = self.occupancy_head(
+                    grid_tokens, reward, (cfg.grid.height, cfg.grid.width)
+                )  # [B, T_ogm, H, W]
         return FiMOutput(
             trajectories=trajectories,
             probabilities=torch.softmax(logits, dim=-1),

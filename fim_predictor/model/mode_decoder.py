@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.profiler import record_function
 
 from fim_predictor.model.attention import TransformerLayer, mlp
 from fim_predictor.model.config import DecoderConfig, EncoderConfig
@@ -105,11 +106,13 @@ class ModeDecoder(nn.Module):
         x = queries.reshape(b * k, tf, c)  # [B*K, Tf, C]
         if self.head == "bimamba":
             cls = self.cls[None].expand(b * k, -1, -1)  # [B*K, 2, C]
-            out = self.mamba(torch.cat([cls[:, :1], x, cls[:, 1:]], dim=1))  # [B*K, Tf+2, C]
+            with record_function("fim/mamba"):
+                out = self.mamba(torch.cat([cls[:, :1], x, cls[:, 1:]], dim=1))  # [B*K, Tf+2, C]
             mode, steps = out[:, 0] + out[:, -1], out[:, 1:-1]  # [B*K, C], [B*K, Tf, C]
         elif self.head == "mamba":
             cls = self.cls[None].expand(b * k, -1, -1)  # [B*K, 1, C]
-            out = self.mamba(torch.cat([x, cls], dim=1))  # [B*K, Tf+1, C]
+            with record_function("fim/mamba"):
+                out = self.mamba(torch.cat([x, cls], dim=1))  # [B*K, Tf+1, C]
             mode, steps = out[:, -1], out[:, :-1]  # [B*K, C], [B*K, Tf, C]
         else:
             steps = self.step_mlp(x)  # [B*K, Tf, C]

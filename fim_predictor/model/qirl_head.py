@@ -10,8 +10,9 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.profiler import record_function
 
-from fim_irl import maxent_irl_loss, sample_rollouts, soft_value_iteration
+from fim_irl import MOVES_8, SoftVIResult, prepare_demo, sample_rollouts, soft_value_iteration, state_visitation
 from fim_predictor.model.config import GridConfig, QIRLConfig
 
 
@@ -53,6 +54,66 @@ class Reasoning:
         return self.grid_tokens.gather(1, flat[..., None].expand(-1, -1, c)).view(b, n, s, c)  # [B, L, S, C]
 
 
+class _SolvedMaxEntNLL(torch.autograd.Function):
+    """``log Z - sum_t R(demo_t)`` per scene from a finished solve; backward injects ``SVF - demo counts``.
+
+    The same value and gradient as :func:`fim_irl.maxent_irl_loss` (``gradient="analytic"``), which solves the
+    (detached) reward itself; here the solve is shared with the rollouts.
+    """
+
+    @staticmethod
+    def forward(ctx, reward, log_z, counts, svf):  # noqa: D102
+        demo_r = torch.where(counts > 0, reward.detach() * counts, torch.zeros_like(counts)).sum(dim=(1, 2))
+        ctx.save_for_backward(None if svf is None else svf - counts)
+        return log_z - demo_r
+
+    @staticmethod
+    def backward(ctx, grad_out):  # noqa: D102
+        (g,) = ctx.saved_tensors
+        if g is None:
+            raise RuntimeError("solved_irl_nll was called without gradients enabled; it cannot be differentiated")
+        return grad_out[:, None, None] * g, None, None, None
+
+
+def solved_irl_nll(
+    reward: torch.Tensor,
+    solved: SoftVIResult,
+    *,
+    demo_path: torch.Tensor,
+    demo_length: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``[B]`` MaxEnt IRL NLL of the demos, equal to ``maxent_irl_loss(..., reduction="none")`` in value and gradient.
+
+    Args:
+        reward: ``[B, H, W]`` the reward ``solved`` was computed from (gradients flow to it).
+        solved: ``soft_value_iteration(reward.detach(), horizon=T, start=start)`` (all cells valid, 8 moves).
+        demo_path: ``[B, Ld, 2]`` long demo cells starting at ``solved.start``.
+        demo_length: Optional ``[B]`` number of leading demo cells to use.
+
+    Returns:
+        ``[B]`` NLL; the state visitation (needed only for the gradient) is computed only when ``reward`` requires
+        a gradient and gradients are enabled.
+
+    Raises:
+        ValueError: As :func:`fim_irl.prepare_demo` for a bad demo.
+    """
+    assert solved.start is not None and solved.log_z is not None
+    demo = prepare_demo(
+        demo_path,
+        start=solved.start,
+        horizon=solved.horizon,
+        shape=tuple(reward.shape),
+        demo_length=demo_length,
+        moves=MOVES_8,
+        dtype=reward.dtype,
+    )
+    svf = None
+    if torch.is_grad_enabled() and reward.requires_grad:
+        with torch.no_grad():
+            svf = state_visitation(solved).svf  # [B, H, W]
+    return _SolvedMaxEntNLL.apply(reward, solved.log_z, demo.counts, svf)
+
+
 class RewardHead(nn.Module):
     """A stack of 1x1 convolutions ``[B, C, H, W] -> [B, H, W]`` (ReLU between, linear output).
 
@@ -77,8 +138,8 @@ class RewardHead(nn.Module):
 class QIRLHead(nn.Module):
     """Query-based IRL: reward map, MaxEnt IRL NLL, GRT rollouts, reasoning tokens.
 
-    Reward map, MaxEnt IRL loss (via :func:`fim_irl.maxent_irl_loss`), ``L`` policy rollouts (GRTs) and the
-    reasoning tokens along them.
+    Reward map, MaxEnt IRL loss (:func:`solved_irl_nll`: the value and gradient of :func:`fim_irl.maxent_irl_loss`,
+    from the solve the rollouts use), ``L`` policy rollouts (GRTs) and the reasoning tokens along them.
 
     The rollouts are sampled from the soft-optimal policy of the *detached* reward (sampling is not
     differentiable); the reasoning tokens are gathered from the grid tokens, so the decoder's losses reach the
@@ -133,20 +194,24 @@ class QIRLHead(nn.Module):
         """
         b = grid_tokens.shape[0]
         horizon = self.grid.plan_horizon
-        reward = self.reward(grid_tokens)  # [B, H, W]
+        with record_function("fim/reward_head"):
+            reward = self.reward(grid_tokens)  # [B, H, W]
         start = self.start_cells(b, grid_tokens.device)  # [B, 2]
         irl_nll = None
-        if demo_path is not None:
-            length = None if demo_length is None else demo_length.clamp(min=0) + 1  # [B] cells used
-            irl_nll = maxent_irl_loss(
-                reward, demo_path=demo_path, start=start, horizon=horizon, demo_length=length, reduction="none"
-            )  # [B]
-        with torch.no_grad():
-            solved = soft_value_iteration(reward.detach(), horizon=horizon, start=start)
-            paths = sample_rollouts(solved, num_samples=num_rollouts, generator=generator)
-        cells = paths.cells  # [B, L, T+1, 2]
-        positions = self.spec.cells_to_metres(cells).to(grid_tokens.dtype)  # [B, L, T+1, 2]
-        index = cells[..., 0] * self.grid.width + cells[..., 1]  # [B, L, T+1]
+        with record_function("fim/irl_solve"):
+            # One soft value iteration serves both the IRL NLL and the rollouts (the NLL of
+            # fim_irl.maxent_irl_loss would solve the same detached reward again).
+            with torch.no_grad():
+                solved = soft_value_iteration(reward.detach(), horizon=horizon, start=start)
+            if demo_path is not None:
+                length = None if demo_length is None else demo_length.clamp(min=0) + 1  # [B] cells used
+                irl_nll = solved_irl_nll(reward, solved, demo_path=demo_path, demo_length=length)  # [B]
+        with record_function("fim/rollouts"):
+            with torch.no_grad():
+                paths = sample_rollouts(solved, num_samples=num_rollouts, generator=generator)
+            cells = paths.cells  # [B, L, T+1, 2]
+            positions = self.spec.cells_to_metres(cells).to(grid_tokens.dtype)  # [B, L, T+1, 2]
+            index = cells[..., 0] * self.grid.width + cells[..., 1]  # [B, L, T+1]
         return Reasoning(
             tokens=None,
             positions=positions,
