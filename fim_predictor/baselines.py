@@ -15,6 +15,16 @@ Multi-mode variant (``num_modes > 1``): the constant-velocity direction rotated 
 evenly over ``[-spread, +spread]``, mode 0 straight ahead, then alternating left/right by growing angle; the
 probabilities are a Gaussian in the angle (``sigma = spread / 2``), normalised, so straight ahead is the most
 probable mode. This is the "constant velocity and heading" family behind the nuScenes physics baselines.
+
+Lane-following variant (:func:`lane_constant_velocity`, a map-aware heuristic): the target keeps its current speed
+but moves along its current lane instead of a straight line. The lane and its continuations are matched
+geometrically on the sample's lane pieces (:func:`fim_predictor.data.labels.current_lane_branches`: the nearest
+piece within 3 m whose direction is within 45 deg of the target's motion, chained through pieces that start where
+it ends). The target's lateral offset from the lane centre shrinks linearly to 0 over ``settle_seconds`` (IDM/MOBIL
+vehicles and human drivers alike settle on the centre). Without a matching lane a sample falls back to
+:func:`constant_velocity`. With ``num_modes > 1`` the modes are the lane's branches (straightest first: a fork
+gives several), then the constant-velocity heading-spread modes; probabilities halve from one mode to the next
+(``p_k`` proportional to ``2^-k``), a fixed prior rather than a fitted one.
 """
 
 from __future__ import annotations
@@ -23,12 +33,15 @@ import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
+
+from fim_predictor.data.labels import LaneGeometry, current_lane_branches
 
 if TYPE_CHECKING:
     from fim_predictor.data.dataset import Batch
 
-__all__ = ["DEFAULT_STEP_SECONDS", "constant_velocity", "step_seconds"]
+__all__ = ["DEFAULT_STEP_SECONDS", "constant_velocity", "lane_constant_velocity", "step_seconds"]
 
 DEFAULT_STEP_SECONDS = 0.1
 """Seconds per step for sources not listed in :data:`STEP_SECONDS` (10 Hz)."""
@@ -90,10 +103,7 @@ def constant_velocity(
         raise ValueError(f"num_modes must be >= 1, got {num_modes}")
     device = batch.agent_features.device
     b, tf = batch.future.shape[:2]
-    if dt is None:
-        dt_t = torch.tensor([step_seconds(s) for s in batch.source], dtype=torch.float64, device=device)
-    else:
-        dt_t = torch.as_tensor(dt, dtype=torch.float64, device=device).expand(b).clone()
+    dt_t = _resolve_dt(batch, dt)
     if not bool((dt_t > 0).all()):
         raise ValueError(f"dt must be > 0 seconds, got {dt_t.tolist()}")
     velocity = _velocity(batch, dt_t, min_speed)  # [B, 2] metres per step
@@ -112,6 +122,96 @@ def constant_velocity(
         weight = torch.exp(-0.5 * (angles / max(spread / 2.0, 1e-9)) ** 2)
         prob = (weight / weight.sum()).expand(b, num_modes)
     return traj.float(), prob.float().contiguous()
+
+
+def _resolve_dt(batch: Batch, dt: float | Sequence[float] | torch.Tensor | None) -> torch.Tensor:
+    b = batch.future.shape[0]
+    device = batch.agent_features.device
+    if dt is None:
+        return torch.tensor([step_seconds(s) for s in batch.source], dtype=torch.float64, device=device)
+    return torch.as_tensor(dt, dtype=torch.float64, device=device).expand(b).clone()
+
+
+def _along(line: np.ndarray, arc: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """``[T, 2]`` points at arc lengths ``arc`` along ``line`` (straight on past its end), ``offset`` to the left."""
+    seg = np.diff(line, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    keep = seg_len > 1e-9
+    if not keep.any():
+        return np.repeat(line[:1], len(arc), axis=0)
+    seg, seg_len = seg[keep], seg_len[keep]
+    vertices = line[0] + np.concatenate([np.zeros((1, 2)), np.cumsum(seg, axis=0)])  # [S + 1, 2]
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    index = np.clip(np.searchsorted(cum, arc, side="right") - 1, 0, len(seg) - 1)
+    unit = seg[index] / seg_len[index, None]
+    along = vertices[index] + (arc - cum[index])[:, None] * unit
+    normal = np.stack([-unit[:, 1], unit[:, 0]], axis=1)
+    return along + offset[:, None] * normal
+
+
+def lane_constant_velocity(
+    batch: Batch,
+    *,
+    num_modes: int = 1,
+    dt: float | Sequence[float] | torch.Tensor | None = None,
+    spread: float = math.radians(20.0),
+    min_speed: float = 0.05,
+    settle_seconds: float = 2.0,
+    geometry: LaneGeometry | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Constant speed along the target's current lane (see the module docstring).
+
+    The return convention is that of :func:`constant_velocity`.
+
+    Args:
+        batch: The batch (agent 0 of each sample is the target; frame: the target at the origin facing +x).
+        num_modes: ``K``; 1 follows the straightest branch of the lane, more add the other branches and then the
+            constant-velocity heading-spread modes.
+        dt: Seconds per step: a number, one per sample, or None for the source's rate (:func:`step_seconds`).
+        spread: Largest heading offset of the constant-velocity modes used to fill ``K``.
+        min_speed: m/s below which the velocity features count as missing (finite-difference fallback).
+        settle_seconds: Seconds over which the lateral offset from the lane centre decays to 0 (> 0).
+        geometry: Lane matching tolerances (:class:`~fim_predictor.data.labels.LaneGeometry`).
+
+    Returns:
+        ``(trajectories [B, K, Tf, 2], probabilities [B, K])`` float32 on the batch's device.
+
+    Raises:
+        ValueError: If ``num_modes < 1``, ``dt`` is not positive or ``settle_seconds`` is not positive.
+    """
+    if num_modes < 1:
+        raise ValueError(f"num_modes must be >= 1, got {num_modes}")
+    if not (math.isfinite(settle_seconds) and settle_seconds > 0):
+        raise ValueError(f"settle_seconds must be a positive number, got {settle_seconds!r}")
+    dt_t = _resolve_dt(batch, dt)
+    if not bool((dt_t > 0).all()):
+        raise ValueError(f"dt must be > 0 seconds, got {dt_t.tolist()}")
+    cv_traj, cv_prob = constant_velocity(batch, num_modes=num_modes, dt=dt_t, spread=spread, min_speed=min_speed)
+    # The heading-spread modes that fill K after the lane branches (straight ahead, mode 0, is left out).
+    fill = cv_traj.double().cpu().numpy()[:, 1:]
+    device = batch.agent_features.device
+    b, tf = batch.future.shape[:2]
+    velocity = _velocity(batch, dt_t, min_speed).cpu().numpy()  # [B, 2] metres per step
+    starts = batch.agent_features[:, 0, -1, :2].double().cpu().numpy()
+    lanes = batch.lane_features[..., :2].double().cpu().numpy()
+    counts = batch.lane_count.cpu().numpy()
+    out = cv_traj.double().cpu().numpy().copy()  # fallback: constant velocity
+    prob = cv_prob.double().cpu().numpy().copy()
+    steps = np.arange(1, tf + 1, dtype=np.float64)
+    decay_weights = 2.0 ** -np.arange(num_modes, dtype=np.float64)
+    for i in range(b):
+        speed = float(np.linalg.norm(velocity[i]))
+        direction = velocity[i] if speed > 1e-9 else batch.agent_features[i, 0, -1, 2:4].double().cpu().numpy()
+        branches, offset = current_lane_branches(lanes[i, : int(counts[i])], starts[i], direction, geometry)
+        if not branches:
+            continue
+        seconds = steps * float(dt_t[i])
+        lateral = offset * np.clip(1.0 - seconds / settle_seconds, 0.0, None)
+        paths = [_along(line, speed * steps, lateral) for line in branches[:num_modes]]
+        paths += list(fill[i][: num_modes - len(paths)])
+        out[i] = np.stack(paths[:num_modes])
+        prob[i] = decay_weights / decay_weights.sum()
+    return torch.from_numpy(out).float().to(device), torch.from_numpy(prob).float().to(device).contiguous()
 
 
 def _mode_angles(num_modes: int, spread: float) -> torch.Tensor:

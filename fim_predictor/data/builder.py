@@ -111,7 +111,7 @@ def build_dataset(
         raise ValueError(f"no input units found for source {options.source!r} in {list(options.inputs)}")
     header = {
         "format_version": FORMAT_VERSION,
-        "options": asdict(options),
+        "options": options.as_dict(),
         "sample_config": config_to_dict(config),
         "units_per_shard": units_per_shard,
         "units": len(units),

@@ -6,9 +6,10 @@ front, handed to worker processes and recomputed identically on resume.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator, Mapping
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,6 +31,11 @@ class SourceOptions:
         episodes: Episodes per env id (highway).
         seed: Base seed (highway).
         episode_seconds: Length of each generated episode in seconds (highway).
+        env_episodes: Episodes of each env id, in the order of ``env_ids`` (highway); None gives ``episodes``
+            to every env id. This is the scenario-mix weight of a corpus recipe.
+        highway: :class:`~fim_env.scenes.highway_config.HighwayConfig` field overrides (highway), as
+            ``{"*": {...}, "<env id>": {...}}``: ``"*"`` applies to every env id, an env id's own entry on top.
+            JSON-able values: ranges as ``[low, high]`` lists, driver kinds by name in ``driver_mix``.
     """
 
     source: str
@@ -39,22 +45,95 @@ class SourceOptions:
     episodes: int = 10
     seed: int = 0
     episode_seconds: float = 30.0
+    env_episodes: tuple[int, ...] | None = None
+    highway: Mapping[str, Mapping[str, Any]] | None = None
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
             raise ValueError(f"source must be one of {SOURCES}, got {self.source!r}")
         if self.targets not in ("focal", "all"):
             raise ValueError(f"targets must be 'focal' or 'all', got {self.targets!r}")
+        if self.env_episodes is not None:
+            counts = tuple(self.env_episodes)
+            if len(counts) != len(self.env_ids) or any(int(c) != c or c < 0 for c in counts):
+                raise ValueError(
+                    f"env_episodes must hold one integer >= 0 per env id ({len(self.env_ids)}: {list(self.env_ids)}), "
+                    f"got {list(counts)}"
+                )
+            object.__setattr__(self, "env_episodes", tuple(int(c) for c in counts))
+        if self.highway is not None:
+            unknown = sorted(set(self.highway) - {"*", *self.env_ids})
+            if unknown:
+                raise ValueError(f"highway overrides name env ids {unknown} that are not in env_ids or '*'")
+            for env_id in self.env_ids:  # fail now, naming the field, rather than in a worker
+                highway_config(self, env_id, self.episode_seconds)
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-able dict of the options.
+
+        The fields added after format 1 are left out at their defaults, so the index header of a build made
+        before they existed still matches on resume.
+        """
+        data = asdict(self)
+        for name in ("env_episodes", "highway"):
+            if data[name] is None:
+                del data[name]
+        return data
+
+    def episodes_of(self, index: int) -> int:
+        """Episodes of ``env_ids[index]``."""
+        return self.episodes if self.env_episodes is None else self.env_episodes[index]
+
+
+_RANGE_FIELDS = ("initial_speed_factor",)
+
+
+def highway_config(options: SourceOptions, env_id: str, episode_seconds: float) -> Any:
+    """The :class:`~fim_env.scenes.highway_config.HighwayConfig` of one env id under ``options.highway``.
+
+    Raises:
+        ValueError: For an unknown field (listing the valid ones) or a value the config rejects.
+    """
+    from fim_env.scenes.highway_config import HighwayConfig
+
+    overrides: dict[str, Any] = {}
+    for key in ("*", env_id):
+        overrides.update((options.highway or {}).get(key, {}))
+    valid = {f.name for f in fields(HighwayConfig)} - {"env_id", "drivers"}
+    unknown = sorted(set(overrides) - valid)
+    if unknown:
+        raise ValueError(f"highway overrides for {env_id}: unknown fields {unknown}; valid: {sorted(valid)}")
+    values: dict[str, Any] = {"episode_seconds": episode_seconds, **overrides}
+    for name in _RANGE_FIELDS:
+        if name in values:
+            values[name] = tuple(values[name])
+    if values.get("env_ranges") is not None:
+        values["env_ranges"] = {k: tuple(v) for k, v in values["env_ranges"].items()}
+    try:
+        return HighwayConfig(env_id=env_id, **values)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"highway overrides for {env_id}: {error}") from error
 
 
 def plan_units(options: SourceOptions) -> list[dict]:
-    """All work units, in a fixed order (sorted paths; env id, then episode)."""
+    """All work units, in a fixed order (sorted paths; env id, then episode; a weighted mix interleaved)."""
     if options.source == "highway":
-        return [
+        units = [
             {"env_id": env_id, "episode": e, "seed": options.seed, "episode_seconds": options.episode_seconds}
-            for env_id in options.env_ids
-            for e in range(options.episodes)
+            for k, env_id in enumerate(options.env_ids)
+            for e in range(options.episodes_of(k))
         ]
+        if options.env_episodes is not None:
+            # A weighted mix is interleaved in proportion to its weights, so every prefix of the shards (a
+            # partial or a --limit build) holds the whole mix; unweighted builds keep their env-major order.
+            position = {env_id: k for k, env_id in enumerate(options.env_ids)}
+            units.sort(
+                key=lambda u: (
+                    (u["episode"] + 0.5) / options.episodes_of(position[u["env_id"]]),
+                    position[u["env_id"]],
+                )
+            )
+        return units
     pattern = "scenario_*.parquet" if options.source == "av2" else "*.pkl"
     files: list[Path] = []
     for item in options.inputs:
@@ -84,9 +163,9 @@ def unit_scenes(options: SourceOptions, unit: dict) -> Iterator[tuple[Scene, np.
         else:
             yield scene, _targets(scene, options)
     else:
-        from fim_env.scenes.highway import HighwayConfig, generate_scenes
+        from fim_env.scenes.highway import generate_scenes
 
-        config = HighwayConfig(env_id=unit["env_id"], episode_seconds=unit["episode_seconds"])
+        config = highway_config(options, unit["env_id"], unit["episode_seconds"])
         # One generator call per episode keeps units independent: episode e of seed s is the same scene
         # whichever shard or worker builds it.
         seed = int(np.random.SeedSequence([unit["seed"], unit["episode"]]).generate_state(1)[0])
