@@ -84,11 +84,36 @@ class MultiHeadAttention(nn.Module):
         Returns:
             ``[B, Lq, C]``.
         """
+        return self.attend(query, self.project_kv(key), key_valid=key_valid, bias=bias)
+
+    def project_kv(self, key: torch.Tensor) -> torch.Tensor:
+        """``[..., C]`` keys -> ``[..., 2C]`` their key and value projections (per token, any leading shape)."""
+        return self.kv(key)
+
+    def attend(
+        self,
+        query: torch.Tensor,
+        kv: torch.Tensor,
+        *,
+        key_valid: torch.Tensor | None = None,
+        bias: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Attend ``query [B, Lq, C]`` to already projected keys/values ``kv [B, Lk, 2C]`` (:meth:`project_kv`).
+
+        Args:
+            query: ``[B, Lq, C]``.
+            kv: ``[B, Lk, 2C]`` from :meth:`project_kv`.
+            key_valid: ``[B, Lk]`` bool padding mask (True = attend); each row needs one True.
+            bias: ``[B, heads, Lq, Lk]`` additive attention bias.
+
+        Returns:
+            ``[B, Lq, C]``.
+        """
         b, lq, c = query.shape
-        lk = key.shape[1]
+        lk = kv.shape[1]
         h = self.num_heads
         q = self.q(query).view(b, lq, h, c // h).transpose(1, 2)  # [B, h, Lq, C/h]
-        k, v = self.kv(key).view(b, lk, 2, h, c // h).permute(2, 0, 3, 1, 4)  # [B, h, Lk, C/h] each
+        k, v = kv.reshape(b, lk, 2, h, c // h).permute(2, 0, 3, 1, 4)  # [B, h, Lk, C/h] each
         mask = attention_mask(key_valid, bias, h, lq, q.dtype)  # [B, h, Lq, Lk] or None
         out = F.scaled_dot_product_attention(
             q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
@@ -140,10 +165,63 @@ class TransformerLayer(nn.Module):
             ``[B, Lq, C]``.
         """
         q = self.norm_q(x)  # [B, Lq, C]
-        if memory is not None and self.norm_kv is None:
+        if memory is None:
+            kv = q if memory_pos is None else q + memory_pos  # [B, Lq, C]
+            projected = self.attn.project_kv(kv)  # [B, Lq, 2C]
+        else:
+            projected = self.project_memory(memory, memory_pos)  # [B, Lk, 2C]
+        return self._update(x, q, projected, key_valid=key_valid, bias=bias)  # [B, Lq, C]
+
+    def project_memory(self, memory: torch.Tensor, memory_pos: torch.Tensor | None = None) -> torch.Tensor:
+        """The memory-only part of :meth:`forward`: ``[..., C]`` memory tokens -> ``[..., 2C]`` keys/values.
+
+        LayerNorm of the memory (+ ``memory_pos``), then the key/value projection, token by token, so it may be
+        computed once per distinct memory token and gathered; :meth:`attend_projected` finishes the layer.
+
+        Args:
+            memory: ``[..., C]`` memory tokens (any leading shape).
+            memory_pos: Positional encoding broadcastable to ``memory``, added after the LayerNorm, or None.
+
+        Returns:
+            ``[..., 2C]`` projected keys and values.
+        """
+        if self.norm_kv is None:
             raise ValueError("this layer was built for self-attention (cross=False) but got a memory")
-        kv = q if memory is None else self.norm_kv(memory)  # [B, Lk, C]
+        kv = self.norm_kv(memory)  # [..., C]
         if memory_pos is not None:
-            kv = kv + memory_pos  # [B, Lk, C]
-        x = x + self.drop(self.attn(q, kv, key_valid=key_valid, bias=bias))  # [B, Lq, C]
+            kv = kv + memory_pos  # [..., C]
+        return self.attn.project_kv(kv)  # [..., 2C]
+
+    def attend_projected(
+        self,
+        x: torch.Tensor,
+        projected: torch.Tensor,
+        *,
+        key_valid: torch.Tensor | None = None,
+        bias: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """:meth:`forward` with a memory already through :meth:`project_memory` (the same result).
+
+        Args:
+            x: ``[B, Lq, C]`` queries.
+            projected: ``[B, Lk, 2C]`` = ``project_memory(memory, memory_pos)``.
+            key_valid: ``[B, Lk]`` bool padding mask of the keys.
+            bias: ``[B, heads, Lq, Lk]`` attention bias.
+
+        Returns:
+            ``[B, Lq, C]``.
+        """
+        return self._update(x, self.norm_q(x), projected, key_valid=key_valid, bias=bias)  # [B, Lq, C]
+
+    def _update(
+        self,
+        x: torch.Tensor,
+        q: torch.Tensor,
+        projected: torch.Tensor,
+        *,
+        key_valid: torch.Tensor | None,
+        bias: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """Residual attention of the normalised queries ``q`` over ``projected`` keys/values, then the FF."""
+        x = x + self.drop(self.attn.attend(q, projected, key_valid=key_valid, bias=bias))  # [B, Lq, C]
         return x + self.drop(self.ff(self.norm_ff(x)))  # [B, Lq, C]
