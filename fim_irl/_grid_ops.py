@@ -128,15 +128,16 @@ class StepNeighbourSums:
             q = p * Wp
             self.first = [src[:, q + sign * d : n - q + sign * d].unbind(0) for d in g.row_offsets]
             self.tmp_out = tmp[q : n - q]
-            self.second = [tmp[q + p + sign * d : n - q - p + sign * d] for d in g.col_offsets]
+            self.second = tuple(tmp[q + p + sign * d : n - q - p + sign * d] for d in g.col_offsets)
             self.out = dst[:, q + p : n - q - p].unbind(0)
         else:
             q = p * Wp + p
             self.first = [src[:, q + sign * d : n - q + sign * d].unbind(0) for d in g.offsets]
             self.out = dst[:, q : n - q].unbind(0)
+        self.rows = list(zip(*self.first, strict=True))  # per source row: its shifted views
 
     @staticmethod
-    def _sum(out: torch.Tensor, parts: list[torch.Tensor]) -> None:
+    def _sum(out: torch.Tensor, parts: tuple[torch.Tensor, ...]) -> None:
         if len(parts) == 1:
             out.copy_(parts[0])
             return
@@ -146,9 +147,8 @@ class StepNeighbourSums:
 
     def __call__(self, t_src: int, t_dst: int) -> None:
         """``dst[t_dst] = N[src[t_src]]`` on the written range."""
-        parts = [rows[t_src] for rows in self.first]
         if self.separable:
-            self._sum(self.tmp_out, parts)
+            self._sum(self.tmp_out, self.rows[t_src])
             self._sum(self.out[t_dst], self.second)
         else:
-            self._sum(self.out[t_dst], parts)
+            self._sum(self.out[t_dst], self.rows[t_src])

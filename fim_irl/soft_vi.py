@@ -22,7 +22,7 @@ Implementation. ``Q_t(s, a) - R(s)`` only depends on the target cell, so
 slice additions over the whole batch. No dense transition matrix and no ``[B, A, H, W]`` temporary is formed.
 
 - ``solver="linear"`` (fast path, tried first by ``"auto"``): ``y_t = exp(R - r0) * N[y_{t+1}]`` in linear
-  space with one scale per scene (renormalised every 8 steps): per step 4 slice additions, 1 multiply, no
+  space with one scale per scene (renormalised every 16 steps): per step 4 slice additions, 1 multiply, no
   ``exp``/``log``. ``V`` is only formed (one ``log``) when :attr:`SoftVIResult.values` is read; rollouts and the
   visitation use ``pi_t(a|s) = y_{t+1}(s+a) / N_t(s)`` directly. It is exact (to rounding) as long as no
   reachable cell's ``y`` falls below ``exp(-85)`` (float32; ``exp(-700)`` float64); this is checked, and
@@ -88,7 +88,7 @@ class _Linear:
 
     def __init__(self, y: torch.Tensor, s: torch.Tensor, logc: torch.Tensor, rescale: dict, geom: GutterGrid) -> None:
         self.y = y  # [T+1, n]: exp(V_t - c_t), 0 on blocked / -inf / gutter cells
-        self.s = s  # [T, n]: N_t = neighbour sum of y[t+1] (+1 where R = -inf / gutter: keeps D / N finite)
+        self.s = s  # [T, n]: N_t = neighbour sum of y[t+1] (> 0 on reachable cells; may be 0 elsewhere)
         self.logc = logc  # [T+1, B, 1]: per-scene scales c_t
         self.rescale = rescale  # {t: [B, 1]}: y_t = exp(R - r0) * N_t / rescale[t] at renormalised steps
         self.geom = geom
@@ -273,7 +273,8 @@ def _linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Li
     S[:, :lo] = 0.0
     S[:, hi:] = 0.0
     tmp = _workspace.empty((n,), dt, dev)
-    every = 8 if dt == torch.float32 else 64  # growth between renormalisations <= 9^every
+    # growth between renormalisations <= 9^every (9^16 = 2e15, far from float32's 3e38); each costs ~8 ops
+    every = 16 if dt == torch.float32 else 64
     renorm = torch.zeros((T + 1, B, 1), dtype=dt, device=dev)  # log of the renormalisation at step t
     rescale = {}
     nsum = StepNeighbourSums(g, Y, S, tmp)
@@ -293,12 +294,11 @@ def _linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Li
             if float(torch.where(ok, Yt, 1.0).amin()) < floor:  # underflow already: stop, use the log path
                 _workspace.give_back(Y, S, tmp)
                 return None
-    S += (~ok).to(dt)  # keeps D / N finite on cells that are never occupied
     # c_t = (T - t + 1) r0 + sum_{u >= t} renorm_u
     steps = torch.arange(T + 1, 0, -1, dtype=dt, device=dev)[:, None, None]
     logc = steps * r0 + renorm.flip(0).cumsum(0).flip(0)
     _workspace.give_back(tmp)
-    low = float(torch.where(ok, Y.amin(dim=0), 1.0).amin())  # smallest y of a reachable cell over all steps
+    low = float(Y.amin(dim=0).masked_fill_(~ok, 1.0).amin())  # smallest y of a reachable cell over all steps
     if not low >= floor:  # a reachable cell underflowed (or is a dead end)
         _workspace.give_back(Y, S)
         return None
@@ -606,7 +606,8 @@ def state_visitation(
             start = policy.start
         if start is None:
             raise ValueError("start must be given ([B, 2] long cells) when the SoftVIResult was solved without one")
-        st = check_start(start, B, H, W, policy.valid, policy.reward.device)
+        # the result's own start was checked when it was solved
+        st = start if start is policy.start else check_start(start, B, H, W, policy.valid, policy.reward.device)
         if policy._linear is not None:
             D = _linear_forward(policy, st)
         elif policy._lean is not None:
