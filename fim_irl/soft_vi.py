@@ -291,9 +291,13 @@ def _linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Li
             Yt.view(B, L).div_(mx)
             rescale[t] = mx
             renorm[t] = mx.log()
-            if float(torch.where(ok, Yt, 1.0).amin()) < floor:  # underflow already: stop, use the log path
+            if float(Yt.masked_fill(~ok, 1.0).amin()) < floor:  # underflow already: stop, use the log path
                 _workspace.give_back(Y, S, tmp)
                 return None
+        elif T - t == 8 and t > 0 and float(Yr[t].masked_fill(~ok, 1.0).amin()) < floor:
+            # wide reward ranges underflow within a few steps: find out early, not at the first renormalisation
+            _workspace.give_back(Y, S, tmp)
+            return None
     # c_t = (T - t + 1) r0 + sum_{u >= t} renorm_u
     steps = torch.arange(T + 1, 0, -1, dtype=dt, device=dev)[:, None, None]
     logc = steps * r0 + renorm.flip(0).cumsum(0).flip(0)
