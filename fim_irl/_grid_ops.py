@@ -6,6 +6,8 @@ the grid (and a fill value elsewhere). No dense transition matrix is ever formed
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 
 
@@ -28,6 +30,16 @@ def stack_neighbours(x: torch.Tensor, moves: list[tuple[int, int]], fill: float)
     H, W = x.shape[-2:]
     xp = torch.nn.functional.pad(x, (p, p, p, p), value=fill) if p else x
     return torch.stack([xp[..., p + di : p + di + H, p + dj : p + dj + W] for di, dj in moves], dim=-3)
+
+
+def _sum_into(out: torch.Tensor, parts: Sequence[torch.Tensor]) -> None:
+    """``out = sum(parts)`` with no temporaries (``out`` must not overlap any part)."""
+    if len(parts) == 1:
+        out.copy_(parts[0])
+        return
+    torch.add(parts[0], parts[1], out=out)
+    for x in parts[2:]:
+        out.add_(x)
 
 
 class GutterGrid:
@@ -78,14 +90,7 @@ class GutterGrid:
     @staticmethod
     def _shift_sum(out: torch.Tensor, x: torch.Tensor, offsets: list[int], lo: int, hi: int) -> None:
         """``out[k] = sum_d x[k + d]`` for ``lo <= k < hi``."""
-        parts = [x[lo + d : hi + d] for d in offsets]
-        o = out[lo:hi]
-        if len(parts) == 1:
-            o.copy_(parts[0])
-            return
-        torch.add(parts[0], parts[1], out=o)
-        for q in parts[2:]:
-            o.add_(q)
+        _sum_into(out[lo:hi], [x[lo + d : hi + d] for d in offsets])
 
     def written_range(self) -> tuple[int, int]:
         """``(lo, hi)``: the flat range :meth:`neighbour_sum` writes."""
@@ -136,19 +141,10 @@ class StepNeighbourSums:
             self.out = dst[:, q : n - q].unbind(0)
         self.rows = list(zip(*self.first, strict=True))  # per source row: its shifted views
 
-    @staticmethod
-    def _sum(out: torch.Tensor, parts: tuple[torch.Tensor, ...]) -> None:
-        if len(parts) == 1:
-            out.copy_(parts[0])
-            return
-        torch.add(parts[0], parts[1], out=out)
-        for x in parts[2:]:
-            out.add_(x)
-
     def __call__(self, t_src: int, t_dst: int) -> None:
         """``dst[t_dst] = N[src[t_src]]`` on the written range."""
         if self.separable:
-            self._sum(self.tmp_out, self.rows[t_src])
-            self._sum(self.out[t_dst], self.second)
+            _sum_into(self.tmp_out, self.rows[t_src])
+            _sum_into(self.out[t_dst], self.second)
         else:
-            self._sum(self.out[t_dst], self.rows[t_src])
+            _sum_into(self.out[t_dst], self.rows[t_src])

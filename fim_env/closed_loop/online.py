@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from fim_env.closed_loop.protocol import TrajectoryPredictor, check_timing
+from fim_env.closed_loop.protocol import TrajectoryPredictor, check_simulator_predictor
 from fim_env.closed_loop.simulation import LiveSimulation
 from fim_env.scenes.highway_config import HighwayConfig
 
@@ -96,15 +96,7 @@ def _check_predictors(predictors: Mapping[str, TrajectoryPredictor], config: Hig
     if not predictors:
         raise ValueError("predictors: give at least one predictor")
     for name, predictor in predictors.items():
-        if not isinstance(predictor, TrajectoryPredictor):
-            raise ValueError(f"predictors[{name!r}]: {type(predictor).__name__} does not implement TrajectoryPredictor")
-        check_timing(
-            predictor,
-            frame_rate=config.record_hz,
-            history_steps=config.history_steps,
-            future_steps=config.future_steps,
-            where=f"the simulator (HighwayConfig of {config.env_id})",
-        )
+        check_simulator_predictor(predictor, config, f"predictors[{name!r}]")
 
 
 def run_online_prediction(

@@ -19,6 +19,7 @@ from typing import NamedTuple, Protocol, runtime_checkable
 import numpy as np
 
 from fim_env.grid import GridSpec
+from fim_env.scenes.highway_config import HighwayConfig
 from fim_env.scenes.scene import Scene
 
 __all__ = ["Forecast", "RewardMapSource", "TrajectoryPredictor", "check_timing"]
@@ -131,3 +132,25 @@ def check_timing(
                 f"({expected / float(frame_rate):g} s at {float(frame_rate):g} Hz) but the checkpoint has {found}; "
                 "set HighwayConfig.history_seconds / future_seconds to the checkpoint's or use a matching checkpoint"
             )
+
+
+def check_simulator_predictor(predictor: object, config: HighwayConfig, name: str = "predictor") -> None:
+    """Raise unless ``predictor`` is a :class:`TrajectoryPredictor` made for ``config``'s recording.
+
+    Args:
+        predictor: The object to check.
+        config: The simulator's settings (frame rate, history and future).
+        name: How the caller calls the argument, for the message.
+
+    Raises:
+        ValueError: If it is not a predictor, or was made for another frame rate, history or future.
+    """
+    if not isinstance(predictor, TrajectoryPredictor):
+        raise ValueError(f"{name}: {type(predictor).__name__} does not implement TrajectoryPredictor")
+    check_timing(
+        predictor,
+        frame_rate=config.record_hz,
+        history_steps=config.history_steps,
+        future_steps=config.future_steps,
+        where=f"the simulator (HighwayConfig of {config.env_id})",
+    )

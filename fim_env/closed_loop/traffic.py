@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from fim_env.closed_loop.protocol import TrajectoryPredictor, check_timing
+from fim_env.closed_loop.protocol import TrajectoryPredictor, check_simulator_predictor
 from fim_env.closed_loop.simulation import LiveSimulation
 from fim_env.closed_loop.vehicle import TrackerConfig, make_follower
 from fim_env.scenes.highway_config import HighwayConfig
@@ -114,15 +114,7 @@ def run_traffic(
     """
     traffic = TrafficConfig() if traffic is None else traffic
     if predictor is not None:
-        if not isinstance(predictor, TrajectoryPredictor):
-            raise ValueError(f"predictor: {type(predictor).__name__} does not implement TrajectoryPredictor")
-        check_timing(
-            predictor,
-            frame_rate=config.record_hz,
-            history_steps=config.history_steps,
-            future_steps=config.future_steps,
-            where=f"the simulator (HighwayConfig of {config.env_id})",
-        )
+        check_simulator_predictor(predictor, config)
     hist = config.history_steps
     dt = 1.0 / config.record_hz
     replan = max(1, int(round(traffic.replan_seconds * config.record_hz)))
