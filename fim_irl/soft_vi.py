@@ -316,7 +316,9 @@ def _linear_forward(res: SoftVIResult, start: torch.Tensor) -> torch.Tensor:
     renormalisation, 1 on most steps), ``G_t = D_t / N_t`` obeys ``G_{t+1} = X * N^T[G_t] / m_{t+1}``: one
     neighbour sum and one multiply per step, no division, and ``D_t = G_t * N_t`` for all ``t < T`` in one
     operation at the end (``D_T = G_T``). ``G_t <= 1 / N_t <= exp(85)`` on reachable cells (float32), so it
-    cannot overflow.
+    cannot overflow. ``G`` is flushed below ``1e-30`` every 4th step (no subnormals at its frontier): a flushed
+    cell held ``D = G * N < 1e-30 * 9^17 ~ 2e-14`` (float32; ``N <= 9^17`` between renormalisations), far below
+    float32 rounding of the visitation.
     """
     B, H, W = res.shape
     T = res.horizon
