@@ -23,7 +23,6 @@ import argparse
 import copy
 import datetime
 import os
-import platform
 import statistics
 import sys
 import time
@@ -40,18 +39,11 @@ from mambapy.pscan import pscan  # noqa: E402
 
 from fim_predictor.model import Mamba, MambaConfig, load_mambapy_state_dict, selective_scan  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from model_speed import cpu_name  # noqa: E402
+
 D_MODEL, N_LAYERS, D_STATE, EXPAND = 128, 4, 16, 2
 BATCH, SEQ = 64 * 6, 62
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def build_models(seed: int = 0):

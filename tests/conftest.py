@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -23,3 +24,13 @@ def shared_data() -> Path:
     if not root.is_dir():
         pytest.skip(f"shared data folder {root} not found (set FIM_SHARED_DATA)")
     return root
+
+
+@pytest.fixture
+def single_torch_thread(tmp_path, monkeypatch):
+    """One intra-op torch thread for the test (restored after it), and a private matplotlib config folder."""
+    monkeypatch.setenv("MPLCONFIGDIR", str(tmp_path / "mpl"))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

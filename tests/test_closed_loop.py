@@ -43,13 +43,7 @@ SIM = HighwayConfig(env_id="merge-v0", episode_seconds=4.0, history_seconds=1.0,
 TASK_CONFIG = {"simulation_frequency": 10, "policy_frequency": 1, "duration": 3, "vehicles_count": 5}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread(tmp_path, monkeypatch):
-    monkeypatch.setenv("MPLCONFIGDIR", str(tmp_path / "mpl"))
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -4,19 +4,11 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from fim_predictor import checkpoint as ckpt
 from fim_predictor.predict import main as predict_main
 
-
-@pytest.fixture(autouse=True)
-def _one_thread(tmp_path, monkeypatch):
-    monkeypatch.setenv("MPLCONFIGDIR", str(tmp_path / "mpl"))
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 def test_shipped_checkpoint_is_present_small_and_loads():
