@@ -20,8 +20,8 @@ def check_reward(reward: object, name: str = "reward") -> torch.Tensor:
     if min(reward.shape) < 1:
         raise ValueError(f"{name} must have B, H, W >= 1, got {tuple(reward.shape)}")
     with torch.no_grad():
-        top = reward.amax()  # NaN if any NaN, +inf if any +inf: one reduction checks both
-        if not bool(top < float("inf")) and not bool(top == float("-inf")):
+        top = float(reward.amax())  # NaN if any NaN, +inf if any +inf: one reduction checks both
+        if not top < float("inf"):  # NaN compares False
             raise ValueError(f"{name} must not contain NaN or +inf (-inf marks forbidden cells)")
     return reward
 

@@ -140,11 +140,21 @@ class StepNeighbourSums:
             self.first = [src[:, q + sign * d : n - q + sign * d].unbind(0) for d in g.offsets]
             self.out = dst[:, q : n - q].unbind(0)
         self.rows = list(zip(*self.first, strict=True))  # per source row: its shifted views
+        self.box3 = g.separable and len(g.row_offsets) == 3 and len(g.col_offsets) == 3
 
     def __call__(self, t_src: int, t_dst: int) -> None:
         """``dst[t_dst] = N[src[t_src]]`` on the written range."""
         if self.separable:
-            _sum_into(self.tmp_out, self.rows[t_src])
+            parts = self.rows[t_src]
+            if self.box3:  # MOVES_8's 3x3 box, unrolled: this runs 2T times per solve
+                torch.add(parts[0], parts[1], out=self.tmp_out)
+                self.tmp_out.add_(parts[2])
+                a, b, c = self.second
+                out = self.out[t_dst]
+                torch.add(a, b, out=out)
+                out.add_(c)
+                return
+            _sum_into(self.tmp_out, parts)
             _sum_into(self.out[t_dst], self.second)
         else:
             _sum_into(self.out[t_dst], self.rows[t_src])

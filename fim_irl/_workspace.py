@@ -4,19 +4,53 @@ Large fresh allocations are returned to the OS by ``free`` and page-faulted back
 VMs that costs as much as the solve itself (~2 ms for 9 MB measured here). The solvers therefore take their
 private buffers (never exposed to callers) from this pool and give them back when done, or, for buffers that a
 :class:`~fim_irl.SoftVIResult` keeps, when that result is garbage-collected. Buffers from the pool hold garbage.
+
+Besides plain tensors (:func:`empty`), the pool keeps whole workspace objects (:func:`take` / :func:`put`): a
+set of buffers together with the strided views the solver's time loop uses, which cost as much to build as
+the loop's arithmetic at small grids.
 """
 
 from __future__ import annotations
 
 import threading
 import weakref
+from collections.abc import Hashable
 
 import torch
 
 _MAX_BYTES = 256 * 2**20  # at most this much is kept idle
 _lock = threading.Lock()
-_free: dict[tuple, list[torch.Tensor]] = {}
+_free: dict[Hashable, list[object]] = {}
 _idle_bytes = 0
+
+
+def take(key: Hashable) -> object | None:
+    """An idle pooled item stored under ``key``, or None."""
+    global _idle_bytes
+    with _lock:
+        lst = _free.get(key)
+        if not lst:
+            return None
+        item = lst.pop()
+        _idle_bytes -= _nbytes(item)
+        return item
+
+
+def put(key: Hashable, item: object) -> None:
+    """Keep ``item`` under ``key`` for reuse (dropped when the pool is full). ``item`` must have ``nbytes``."""
+    global _idle_bytes
+    nbytes = _nbytes(item)
+    with _lock:
+        if _idle_bytes + nbytes > _MAX_BYTES:
+            return
+        _free.setdefault(key, []).append(item)
+        _idle_bytes += nbytes
+
+
+def _nbytes(item: object) -> int:
+    if isinstance(item, torch.Tensor):
+        return item.numel() * item.element_size()
+    return int(item.nbytes)  # type: ignore[attr-defined]
 
 
 def empty(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
@@ -24,34 +58,25 @@ def empty(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device | str
     dev = torch.device(device)
     if dev.type != "cpu":
         return torch.empty(shape, dtype=dtype, device=dev)
-    key = (tuple(shape), dtype)
-    global _idle_bytes
-    with _lock:
-        lst = _free.get(key)
-        if lst:
-            t = lst.pop()
-            _idle_bytes -= t.numel() * t.element_size()
-            return t
-    return torch.empty(shape, dtype=dtype, device=dev)
+    t = take((tuple(shape), dtype))
+    return t if t is not None else torch.empty(shape, dtype=dtype, device=dev)  # type: ignore[return-value]
 
 
 def give_back(*tensors: torch.Tensor) -> None:
     """Return buffers to the pool (the caller must hold no other reference or view to them)."""
-    global _idle_bytes
-    with _lock:
-        for t in tensors:
-            if t.device.type != "cpu" or not t.is_contiguous():
-                continue
-            nbytes = t.numel() * t.element_size()
-            if _idle_bytes + nbytes > _MAX_BYTES:
-                continue
-            _free.setdefault((tuple(t.shape), t.dtype), []).append(t)
-            _idle_bytes += nbytes
+    for t in tensors:
+        if t.device.type == "cpu" and t.is_contiguous():
+            put((tuple(t.shape), t.dtype), t)
 
 
 def give_back_when_dead(owner: object, *tensors: torch.Tensor) -> None:
     """Return ``tensors`` to the pool once ``owner`` is garbage-collected."""
     weakref.finalize(owner, give_back, *tensors)
+
+
+def put_when_dead(owner: object, key: Hashable, item: object) -> None:
+    """:func:`put` ``item`` under ``key`` once ``owner`` is garbage-collected."""
+    weakref.finalize(owner, put, key, item)
 
 
 def clear() -> None:

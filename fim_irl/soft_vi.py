@@ -48,9 +48,9 @@ from typing import NamedTuple
 
 import torch
 
-from . import _workspace
 from ._checks import check_horizon, check_reward, check_start, check_valid
-from ._grid_ops import GutterGrid, StepNeighbourSums, gather_shifted, stack_neighbours
+from ._grid_ops import GutterGrid, gather_shifted, stack_neighbours
+from ._linear import LinearSolution, flush_threshold, linear_forward, linear_solve, underflow_threshold
 from .moves import MOVES_4, MOVES_8, moves_tensor
 
 __all__ = ["SoftVIResult", "Visitation", "soft_value_iteration", "state_visitation"]
@@ -65,34 +65,6 @@ def _moves_list(moves) -> list[tuple[int, int]]:
     if isinstance(moves, tuple) and moves in _KNOWN_MOVES:  # the validated defaults: skip re-validation
         return list(_KNOWN_MOVES[moves])
     return [tuple(int(v) for v in row) for row in moves_tensor(moves).tolist()]
-
-
-def _underflow_threshold(dtype: torch.dtype) -> float:
-    """``-log`` of the smallest neighbour sum the fast path trusts."""
-    return 60.0 if dtype == torch.float32 else 600.0
-
-
-def _flush_threshold(dtype: torch.dtype) -> float:
-    """Exponents below this are flushed to exactly 0 (``exp`` would give subnormals, which are ~100x slower)."""
-    return -85.0 if dtype == torch.float32 else -700.0
-
-
-class _Linear:
-    """Internals of the fast linear-space solver, time-major, flat in the :class:`GutterGrid` layout (internal).
-
-    ``y`` and ``s`` come from the work-buffer pool and go back to it when this object is garbage-collected, so
-    they must never be handed out (everything public is computed from them into new tensors).
-    """
-
-    __slots__ = ("y", "s", "logc", "rescale", "geom", "__weakref__")
-
-    def __init__(self, y: torch.Tensor, s: torch.Tensor, logc: torch.Tensor, rescale: dict, geom: GutterGrid) -> None:
-        self.y = y  # [T+1, n]: exp(V_t - c_t), 0 on blocked / -inf / gutter cells
-        self.s = s  # [T, n]: N_t = neighbour sum of y[t+1] (> 0 on reachable cells; may be 0 elsewhere)
-        self.logc = logc  # [T+1, B, 1]: per-scene scales c_t
-        self.rescale = rescale  # {t: [B, 1]}: y_t = exp(R - r0) * N_t / rescale[t] at renormalised steps
-        self.geom = geom
-        _workspace.give_back_when_dead(self, y, s)
 
 
 class _Lean(NamedTuple):
@@ -128,7 +100,7 @@ class SoftVIResult:
     log_z: torch.Tensor | None = None
     _values_tm: torch.Tensor | None = field(default=None, repr=False)
     _lean: _Lean | None = field(default=None, repr=False)
-    _linear: _Linear | None = field(default=None, repr=False)
+    _linear: LinearSolution | None = field(default=None, repr=False)
     _policy: torch.Tensor | None = field(default=None, repr=False)
 
     @property
@@ -189,7 +161,7 @@ class SoftVIResult:
             offs = torch.tensor(g.offsets, device=cells.device)
             yn = lin.y[t + 1][k[..., None] + offs]  # [B, L, A]; gutters are 0 = off-grid
             alive = (lin.y[t][k] > 0)[..., None]
-            return torch.where(alive, (yn / lin.s[t][k][..., None]).log(), NEG_INF)
+            return torch.where(alive, (yn / yn.sum(dim=-1, keepdim=True)).log(), NEG_INF)
         if self._lean is not None:  # flat gutter layout: neighbours are flat offsets, off-grid reads -inf
             g = self._lean.geom
             k = g.flat_index(torch.arange(B, device=cells.device)[:, None], i, j)  # [B, L]
@@ -244,112 +216,6 @@ def _gather_neighbours(x: torch.Tensor, b, i, j, moves) -> torch.Tensor:
     inb = (ni >= 0) & (ni < H) & (nj >= 0) & (nj < W)
     vals = x[b[:, None].expand_as(ni), ni.clamp(0, H - 1), nj.clamp(0, W - 1)]
     return torch.where(inb, vals, torch.full_like(vals, NEG_INF))
-
-
-def _linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Linear | None:
-    """Fast path: ``y_t = exp(R - r0) * N[y_{t+1}]`` in linear space, one scale per scene (no exp/log per step).
-
-    ``y_t = exp(V_t - c_t)`` with ``c_t = c_{t+1} + r0`` (``r0`` = the scene's largest reward), renormalised
-    to a maximum of 1 every few steps. Values below ``exp(-85)`` (float32) would lose precision: if any reachable
-    cell's ``y`` is below it at any step (one minimum over all steps, and one per renormalisation to stop early),
-    returns None and the caller uses the log-space solver.
-    """
-    B, H, W = Rm.shape
-    dt, dev = Rm.dtype, Rm.device
-    g = GutterGrid(B, H, W, moves)
-    n, L = g.n, g.L
-    R = g.pad(Rm, NEG_INF)  # [n]
-    ok = R > NEG_INF  # R holds no NaN / +inf (checked by the caller)
-    r0 = R.view(B, L).amax(dim=1, keepdim=True).nan_to_num_(neginf=0.0)  # [B, 1]
-    flush = _flush_threshold(dt)
-    floor = math.exp(flush)
-    Y = _workspace.empty((T + 1, n), dt, dev)  # private to the result: pooled, returned when it dies
-    S = _workspace.empty((T, n), dt, dev)
-    X = Y[T]  # y_T = exp(R - r0)
-    torch.sub(R.view(B, L), r0, out=X.view(B, L))
-    torch.nn.functional.threshold_(X, flush, NEG_INF)
-    X.exp_()
-    lo, hi = g.written_range()
-    S[:, :lo] = 0.0
-    S[:, hi:] = 0.0
-    tmp = _workspace.empty((n,), dt, dev)
-    # growth between renormalisations <= 9^every (9^16 = 2e15, far from float32's 3e38); each costs ~8 ops
-    every = 16 if dt == torch.float32 else 64
-    renorm = torch.zeros((T + 1, B, 1), dtype=dt, device=dev)  # log of the renormalisation at step t
-    rescale = {}
-    nsum = StepNeighbourSums(g, Y, S, tmp)
-    Yr, Sr = Y.unbind(0), S.unbind(0)
-    # No per-step flush: values below `floor` (subnormals included) are found by one minimum over all steps at
-    # the end (and at each renormalisation), and any such reachable cell sends the solve to the log-space path.
-    for t in range(T - 1, -1, -1):
-        nsum(t + 1, t)
-        torch.mul(Sr[t], X, out=Yr[t])
-        if (T - t) % every == 0 and t > 0:
-            Yt = Yr[t]
-            mx = Yt.view(B, L).amax(dim=1, keepdim=True)
-            mx = torch.where(mx > 0, mx, 1.0)
-            Yt.view(B, L).div_(mx)
-            rescale[t] = mx
-            renorm[t] = mx.log()
-            if float(Yt.masked_fill(~ok, 1.0).amin()) < floor:  # underflow already: stop, use the log path
-                _workspace.give_back(Y, S, tmp)
-                return None
-        elif T - t == 8 and t > 0 and float(Yr[t].masked_fill(~ok, 1.0).amin()) < floor:
-            # wide reward ranges underflow within a few steps: find out early, not at the first renormalisation
-            _workspace.give_back(Y, S, tmp)
-            return None
-    # c_t = (T - t + 1) r0 + sum_{u >= t} renorm_u
-    steps = torch.arange(T + 1, 0, -1, dtype=dt, device=dev)[:, None, None]
-    logc = steps * r0 + renorm.flip(0).cumsum(0).flip(0)
-    _workspace.give_back(tmp)
-    low = float(Y.amin(dim=0).masked_fill_(~ok, 1.0).amin())  # smallest y of a reachable cell over all steps
-    if not low >= floor:  # a reachable cell underflowed (or is a dead end)
-        _workspace.give_back(Y, S)
-        return None
-    return _Linear(Y, S, logc, rescale, g)
-
-
-def _linear_forward(res: SoftVIResult, start: torch.Tensor) -> torch.Tensor:
-    """Forward pass of the linear solver; ``D`` time-major ``[T + 1, B, H, W]`` (a view).
-
-    ``D_{t+1} = y_{t+1} * N^T[D_t / N_t]``. Since ``y_t = X * N_t / m_t`` (``X = exp(R - r0)``, ``m_t`` the
-    renormalisation, 1 on most steps), ``G_t = D_t / N_t`` obeys ``G_{t+1} = X * N^T[G_t] / m_{t+1}``: one
-    neighbour sum and one multiply per step, no division, and ``D_t = G_t * N_t`` for all ``t < T`` in one
-    operation at the end (``D_T = G_T``). ``G_t <= 1 / N_t <= exp(85)`` on reachable cells (float32), so it
-    cannot overflow. ``G`` is flushed below ``1e-30`` every 4th step (no subnormals at its frontier): a flushed
-    cell held ``D = G * N < 1e-30 * 9^17 ~ 2e-14`` (float32; ``N <= 9^17`` between renormalisations), far below
-    float32 rounding of the visitation.
-    """
-    B, H, W = res.shape
-    T = res.horizon
-    lin = res._linear
-    g = lin.geom
-    Y, S = lin.y, lin.s
-    dt, dev = Y.dtype, Y.device
-    n, L = g.n, g.L
-    D = torch.empty((T + 1, n), dtype=dt, device=dev)  # holds G_t until the final multiply
-    D[0].zero_()
-    k0 = g.flat_index(torch.arange(B, device=dev), start[:, 0], start[:, 1])
-    D[0][k0] = S[0][k0].reciprocal()
-    lo, hi = g.written_range()
-    D[1:, :lo] = 0.0
-    D[1:, hi:] = 0.0
-    tmp = _workspace.empty((n,), dt, dev)
-    nsum = StepNeighbourSums(g, D, D, tmp, sign=-1)
-    Dr, X = D.unbind(0), Y[T]
-    dmin = 1e-30 if dt == torch.float32 else 1e-300
-    for t in range(T):
-        nsum(t, t + 1)
-        Gn = Dr[t + 1]
-        Gn.mul_(X)
-        m = lin.rescale.get(t + 1)
-        if m is not None:
-            Gn.view(B, L).div_(m)
-        if t % 4 == 3 or t == T - 1:  # flush values < 1e-30: no subnormals piling up at the frontier
-            torch.nn.functional.threshold_(Gn, dmin, 0.0)
-    D[:T] *= S
-    _workspace.give_back(tmp)
-    return g.interior(D)
 
 
 def _dense_backward_step(
@@ -408,8 +274,8 @@ def _lean_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Lean
     V[T] = R
     ok = torch.isfinite(R)
     okpen = (~ok).to(dt)  # +1 where a cell is never occupied with positive probability: keeps D / N finite
-    tiny = math.exp(-_underflow_threshold(dt))
-    flush = _flush_threshold(dt)
+    tiny = math.exp(-underflow_threshold(dt))
+    flush = flush_threshold(dt)
     offs = torch.tensor(g.offsets, device=dev)
     flagged: list = [None] * T
     for t in range(T - 1, -1, -1):
@@ -508,7 +374,7 @@ def soft_value_iteration(
         with torch.no_grad():
             Rm = reward.detach() if valid is None else torch.where(vmask, reward.detach(), NEG_INF)
             if solver != "log":
-                linear = _linear_solve(Rm, T, mv)
+                linear = linear_solve(Rm, T, mv)
                 if linear is None and solver == "linear":
                     raise ValueError("solver='linear' cannot represent these rewards (range too wide); use 'auto'")
             if linear is None:
@@ -516,7 +382,7 @@ def soft_value_iteration(
                 V = lean.geom.interior(lean.values)
             elif st is not None:
                 k = linear.geom.flat_index(torch.arange(B, device=reward.device), st[:, 0], st[:, 1])
-                log_z = linear.y[0][k].log() + linear.logc[0, :, 0]
+                log_z = linear.y[0][k].log() + linear.logc0()
     if st is not None and log_z is None:
         log_z = V[0][torch.arange(B, device=reward.device), st[:, 0], st[:, 1]]
     result = SoftVIResult(
@@ -535,7 +401,7 @@ def soft_value_iteration(
 
 
 def _lean_forward(res: SoftVIResult, start: torch.Tensor) -> torch.Tensor:
-    """Forward pass of the lean solver: ``D`` time-major ``[T + 1, B, H, W]`` (a view). No autograd.
+    """Forward pass of the lean solver: ``D`` ``[T + 1, n]``, flat and time-major (a new tensor). No autograd.
 
     ``D_{t+1}(s') = E_t(s') * sum_a (D_t / N_t)(s' - a)`` plus the outflow of the exactly solved cells.
     """
@@ -569,7 +435,7 @@ def _lean_forward(res: SoftVIResult, start: torch.Tensor) -> torch.Tensor:
             k, pi = f
             contrib = D[t][k][:, None] * pi  # [K, A]; lands on k + offset (pi = 0 on gutter targets)
             Dn.index_add_(0, (k[:, None] + offs).reshape(-1), contrib.reshape(-1))
-    return g.interior(D)
+    return D
 
 
 def _generic_forward(pi: torch.Tensor, start: torch.Tensor, moves: list[tuple[int, int]]) -> torch.Tensor:
@@ -583,6 +449,11 @@ def _generic_forward(pi: torch.Tensor, start: torch.Tensor, moves: list[tuple[in
         # mass lands on s + a: out[s'] = X[s' - a]
         Ds.append(sum(gather_shifted(X[:, a], -di, -dj, 0.0) for a, (di, dj) in enumerate(moves)))
     return torch.stack(Ds, dim=0)
+
+
+def _flat_visitation(D: torch.Tensor, g: GutterGrid) -> Visitation:
+    """:class:`Visitation` of a flat ``[T + 1, n]`` gutter-layout ``D`` (the sum runs over contiguous rows)."""
+    return Visitation(per_step=g.interior(D).transpose(0, 1), svf=g.interior(D.sum(dim=0)).contiguous())
 
 
 def state_visitation(
@@ -614,12 +485,11 @@ def state_visitation(
             raise ValueError("start must be given ([B, 2] long cells) when the SoftVIResult was solved without one")
         # the result's own start was checked when it was solved
         st = start if start is policy.start else check_start(start, B, H, W, policy.valid, policy.reward.device)
-        if policy._linear is not None:
-            D = _linear_forward(policy, st)
-        elif policy._lean is not None:
-            D = _lean_forward(policy, st)
-        else:
-            D = _generic_forward(policy.policy, st, list(policy.moves))
+        if policy._linear is not None:  # flat [T + 1, n] in the gutter layout
+            return _flat_visitation(linear_forward(policy._linear, st), policy._linear.geom)
+        if policy._lean is not None:
+            return _flat_visitation(_lean_forward(policy, st), policy._lean.geom)
+        D = _generic_forward(policy.policy, st, list(policy.moves))
     elif isinstance(policy, torch.Tensor):
         if policy.ndim != 5 or policy.dtype not in (torch.float32, torch.float64):
             raise ValueError(f"policy must be a float tensor [B, T, A, H, W], got {tuple(policy.shape)} {policy.dtype}")
