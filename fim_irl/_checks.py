@@ -73,8 +73,10 @@ def check_start(
         raise ValueError(f"start must have shape [{B}, 2] holding (i, j), got {tuple(start.shape)}")
     start = start.to(device=device, dtype=torch.long)
     i, j = start[:, 0], start[:, 1]
-    off = (i < 0) | (i >= H) | (j < 0) | (j >= W)
-    if bool(off.any()):
+    lo, hi = torch.aminmax(start, dim=0)  # one reduction for the common, all-on-grid case
+    (ilo, jlo), (ihi, jhi) = lo.tolist(), hi.tolist()
+    if ilo < 0 or jlo < 0 or ihi >= H or jhi >= W:
+        off = (i < 0) | (i >= H) | (j < 0) | (j >= W)
         b = int(off.nonzero()[0, 0])
         raise ValueError(
             f"start must lie on the {H}x{W} grid (0 <= i < {H}, 0 <= j < {W}); scene {b} has {start[b].tolist()}"

@@ -68,6 +68,7 @@ class GutterGrid:
         self.row_offsets = [di * self.Wp for di in dis]
         self.col_offsets = list(djs)
         self.offsets = [di * self.Wp + dj for di, dj in moves]
+        self._scene_base: torch.Tensor | None = None  # [B] flat position of each scene's cell (0, 0), cached
 
     def pad(self, x: torch.Tensor, fill: float) -> torch.Tensor:
         """``[..., B, H, W]`` -> flat ``[..., B * L]`` with ``fill`` in the gutters (a new contiguous tensor)."""
@@ -82,6 +83,13 @@ class GutterGrid:
         p = self.top
         v = flat.view(*flat.shape[:-1], self.B, self.Hp, self.Wp)
         return v[..., p : p + self.H, : self.W]
+
+    def start_index(self, cells: torch.Tensor) -> torch.Tensor:
+        """``[B]`` flat positions of one long cell ``(i, j)`` per scene (``cells`` ``[B, 2]``)."""
+        base = self._scene_base
+        if base is None or base.device != cells.device:
+            base = self._scene_base = torch.arange(self.B, device=cells.device) * self.L + self.top * self.Wp
+        return torch.add(base, cells[:, 0], alpha=self.Wp).add_(cells[:, 1])
 
     def flat_index(self, b: torch.Tensor, i: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
         """Flat positions of cells ``(b, i, j)`` (any broadcastable integer tensors)."""
@@ -120,7 +128,8 @@ class StepNeighbourSums:
     """Neighbour sums between rows of time-major ``[T, n]`` buffers, with every slice view made up front.
 
     Inside the solvers' time loops the per-op cost (~4 us) is comparable to the arithmetic itself at 32x32, and
-    cutting ``~10`` slice/select views per step out of the loop removes about a fifth of the time. ``src`` and
+    cutting ``~10`` slice/select views per step out of the loop removes about a fifth of the time (the fast path
+    keeps these objects in its pooled workspaces, so they are built once per shape). ``src`` and
     ``dst`` are 2-D ``[T_src, n]`` / ``[T_dst, n]`` flat gutter buffers; :meth:`__call__` computes
     ``dst[t_dst] = neighbour_sum(src[t_src])`` exactly like :meth:`GutterGrid.neighbour_sum` (only the written
     range of ``dst`` is touched). ``tmp`` is a ``[n]`` scratch buffer.

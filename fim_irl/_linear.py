@@ -87,12 +87,13 @@ class LinearSolution:
 
     __slots__ = ("ws", "r0", "rescale", "horizon", "__weakref__")
 
-    def __init__(self, ws: LinearWorkspace, key: tuple, r0: torch.Tensor, rescale: dict, horizon: int) -> None:
+    def __init__(self, ws: LinearWorkspace, key: tuple | None, r0: torch.Tensor, rescale: dict, horizon: int) -> None:
         self.ws = ws
         self.r0 = r0  # [B, 1]: the scenes' largest rewards
         self.rescale = rescale  # {t: [B, 1] m_t}: y_t = X * N_t / m_t at renormalised steps
         self.horizon = horizon
-        _workspace.put_when_dead(self, key, ws)
+        if key is not None:
+            _workspace.put_when_dead(self, key, ws)
 
     @property
     def geom(self) -> GutterGrid:
@@ -123,6 +124,11 @@ class LinearSolution:
         return c
 
 
+def _release(key: tuple | None, ws: LinearWorkspace) -> None:
+    if key is not None:
+        _workspace.put(key, ws)
+
+
 def linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> LinearSolution | None:
     """Backward pass of the fast path on ``Rm`` (``[B, H, W]``, ``-inf`` = blocked / forbidden). No autograd.
 
@@ -132,8 +138,9 @@ def linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> Line
     """
     B, H, W = Rm.shape
     dt, dev = Rm.dtype, Rm.device
-    key = LinearWorkspace.key(B, H, W, T, moves, dt, dev)
-    ws = _workspace.take(key) if dev.type == "cpu" else None
+    # pooled on the CPU only: there fresh buffers cost page faults; on a GPU torch's caching allocator has them
+    key = LinearWorkspace.key(B, H, W, T, moves, dt, dev) if dev.type == "cpu" else None
+    ws = None if key is None else _workspace.take(key)
     if ws is None:
         ws = LinearWorkspace(B, H, W, T, moves, dt, dev)
     L = ws.geom.L
@@ -167,14 +174,14 @@ def linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> Line
             Yv.div_(mx)
             rescale[t] = mx
             if underflowed(Yt):
-                _workspace.put(key, ws)
+                _release(key, ws)
                 return None
         elif t > 0 and T - t == 8 and underflowed(Yt):  # wide reward ranges underflow within a few steps
-            _workspace.put(key, ws)
+            _release(key, ws)
             return None
     torch.amin(ws.Y, dim=0, out=chk)
     if not float(chk.add_(pen).amin()) >= floor:  # an enterable cell underflowed at some step (or NaN)
-        _workspace.put(key, ws)
+        _release(key, ws)
         return None
     return LinearSolution(ws, key, r0, rescale, T)
 
@@ -196,7 +203,7 @@ def linear_forward(sol: LinearSolution, start: torch.Tensor) -> torch.Tensor:
     B, L, n = g.B, g.L, g.n
     dt, dev = ws.Y.dtype, ws.Y.device
     dmin = 1e-30 if dt == torch.float32 else 1e-300
-    k0 = g.flat_index(torch.arange(B, device=dev), start[:, 0], start[:, 1])
+    k0 = g.start_index(start)
     X, Yr, Gr, K = ws.Yr[T], ws.Yr, ws.Gr, ws.K[0]
     D = torch.empty((T + 1, n), dtype=dt, device=dev)
     Dr = D.unbind(0)  # rows 1..T are written whole by the loop

@@ -23,10 +23,10 @@ slice additions over the whole batch. No dense transition matrix and no ``[B, A,
 
 - ``solver="linear"`` (fast path, tried first by ``"auto"``): ``y_t = exp(R - r0) * N[y_{t+1}]`` in linear
   space with one scale per scene (renormalised every 16 steps): per step 4 slice additions, 1 multiply, no
-  ``exp``/``log``. ``V`` is only formed (one ``log``) when :attr:`SoftVIResult.values` is read; rollouts and the
-  visitation use ``pi_t(a|s) = y_{t+1}(s+a) / N_t(s)`` directly. It is exact (to rounding) as long as no
-  reachable cell's ``y`` falls below ``exp(-85)`` (float32; ``exp(-700)`` float64); this is checked, and
-  otherwise ``"auto"`` falls back to
+  ``exp``/``log`` (:mod:`fim_irl._linear`). ``V`` is only formed (one ``log``) when :attr:`SoftVIResult.values`
+  is read; rollouts and the visitation use ``pi_t(a|s) = y_{t+1}(s+a) / N_t(s)`` directly. It is exact (to
+  rounding) as long as no enterable cell's ``y`` falls below ``exp(-85)`` (float32; ``exp(-700)`` float64); this
+  is checked, and otherwise ``"auto"`` falls back to
 - ``solver="log"`` (robust): per step ``V_t = R + m_t + log N[exp(V_{t+1} - m_t)]`` with ``m_t`` the scene's
   maximum; cells whose neighbourhood underflows relative to ``m_t`` are re-solved exactly with a per-cell
   log-sum-exp (a whole step at once when they are many), so it is exact for rewards of any magnitude
@@ -34,9 +34,10 @@ slice additions over the whole batch. No dense transition matrix and no ``[B, A,
 
 The forward pass uses the same factorisation: ``D_{t+1} = y_{t+1} * N^T[D_t / N_t]``.
 
-Memory (lean by design): the solvers store two ``[T(+1), B, H, W]`` arrays (``y`` and ``N``; the log path three),
-e.g. 128x128, B=32, T=30, float32: ~130 MB. The full policy ``pi [B, T, A, H, W]`` (~570 MB there) is only
-built when :attr:`SoftVIResult.policy` is read; rollouts and visitation never need it.
+Memory (lean by design): the fast path stores one ``[T + 1, B, H, W]`` array (``y``) plus a few per-step rows,
+e.g. 128x128, B=32, T=30, float32: ~70 MB; the log path stores three. The visitation adds its output ``D``. The
+full policy ``pi [B, T, A, H, W]`` (~570 MB there) is only built when :attr:`SoftVIResult.policy` is read;
+rollouts and visitation never need it.
 """
 
 from __future__ import annotations
@@ -362,7 +363,8 @@ def soft_value_iteration(
     if vmask is None:
         vmask = torch.ones((B, H, W), dtype=torch.bool, device=reward.device)
     mv = _moves_list(moves)
-    st = None if start is None else check_start(start, B, H, W, vmask, reward.device)
+    # without a mask every on-grid start is valid: skip the lookup
+    st = None if start is None else check_start(start, B, H, W, None if valid is None else vmask, reward.device)
     if solver not in ("auto", "linear", "log"):
         raise ValueError(f"solver must be 'auto', 'linear' or 'log', got {solver!r}")
     V = lean = linear = None
@@ -381,8 +383,7 @@ def soft_value_iteration(
                 lean = _lean_solve(Rm, T, mv)
                 V = lean.geom.interior(lean.values)
             elif st is not None:
-                k = linear.geom.flat_index(torch.arange(B, device=reward.device), st[:, 0], st[:, 1])
-                log_z = linear.y[0][k].log() + linear.logc0()
+                log_z = linear.y[0][linear.geom.start_index(st)].log() + linear.logc0()
     if st is not None and log_z is None:
         log_z = V[0][torch.arange(B, device=reward.device), st[:, 0], st[:, 1]]
     result = SoftVIResult(

@@ -1,0 +1,130 @@
+"""fim_irl's linear-space fast path against the log-space path, and its pooled workspaces."""
+
+import gc
+import threading
+
+import pytest
+import torch
+
+from fim_irl import MOVES_4, MOVES_8, _workspace, soft_value_iteration, state_visitation
+
+
+def random_mdp(seed: int):
+    """A small random batch: shape, horizon (crossing the 8-step check and the 16-step renormalisations), blocks."""
+    g = torch.Generator().manual_seed(seed)
+    B = int(torch.randint(1, 5, (1,), generator=g))
+    H = int(torch.randint(2, 12, (1,), generator=g))
+    W = int(torch.randint(2, 12, (1,), generator=g))
+    T = int(torch.randint(1, 40, (1,), generator=g))
+    dtype = torch.float64 if seed % 3 == 0 else torch.float32
+    R = (torch.randn(B, H, W, generator=g) * 2).to(dtype)
+    valid = torch.rand(B, H, W, generator=g) > 0.2
+    start = torch.stack([torch.randint(0, H, (B,), generator=g), torch.randint(0, W, (B,), generator=g)], dim=1)
+    valid[torch.arange(B), start[:, 0], start[:, 1]] = True
+    moves = MOVES_4 if seed % 4 == 1 else MOVES_8
+    return R, valid if seed % 2 else None, start, T, moves
+
+
+def assert_same_solution(fast, ref, start):
+    """log Z, values, visitation and sampled-cell policies of two results agree to float rounding."""
+    tol = dict(rtol=1e-4, atol=1e-5) if fast.reward.dtype == torch.float32 else dict(rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(fast.log_z, ref.log_z, **tol)
+    fin = torch.isfinite(ref.values)
+    assert torch.equal(fin, torch.isfinite(fast.values))
+    torch.testing.assert_close(fast.values[fin], ref.values[fin], **tol)
+    vf, vr = state_visitation(fast), state_visitation(ref)
+    torch.testing.assert_close(vf.per_step, vr.per_step, **tol)
+    torch.testing.assert_close(vf.svf, vr.svf, **tol)
+    assert vf.svf.is_contiguous()
+    cells = start[:, None, :]  # [B, 1, 2]
+    for t in (0, fast.horizon - 1):
+        torch.testing.assert_close(fast.log_policy_at(t, cells).exp(), ref.log_policy_at(t, cells).exp(), **tol)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_fast_path_matches_log_path(seed):
+    R, valid, start, T, moves = random_mdp(seed)
+    auto = soft_value_iteration(R, horizon=T, valid=valid, moves=moves, start=start)
+    ref = soft_value_iteration(R, horizon=T, valid=valid, moves=moves, start=start, solver="log")
+    assert ref.solver == "log"
+    if auto.solver == "log":  # an isolated cell decays like exp(T * (R - max R)): the fast path must refuse
+        with pytest.raises(ValueError, match="solver='linear'"):
+            soft_value_iteration(R, horizon=T, valid=valid, moves=moves, start=start, solver="linear")
+    assert_same_solution(auto, ref, start)
+
+
+def test_fast_path_taken_for_moderate_rewards():
+    taken = 0
+    for seed in range(40):
+        R, valid, start, T, moves = random_mdp(seed)
+        taken += soft_value_iteration(R, horizon=T, valid=valid, moves=moves, start=start).solver == "linear"
+    assert taken >= 32  # 36 of 40 here; the others hold cells that decay below exp(-85)
+
+
+def test_reused_workspace_does_not_alias_live_results():
+    g = torch.Generator().manual_seed(0)
+    shape, T = (3, 9, 7), 20
+    start = torch.tensor([[4, 3]] * 3)
+    Rs = [torch.randn(shape, generator=g) for _ in range(3)]
+    a = soft_value_iteration(Rs[0], horizon=T, start=start)
+    va = state_visitation(a).per_step.clone()
+    b = soft_value_iteration(Rs[1], horizon=T, start=start)  # a is alive: b gets its own workspace
+    vb = state_visitation(b).per_step.clone()
+    assert torch.equal(state_visitation(a).per_step, va)
+    del a
+    gc.collect()
+    c = soft_value_iteration(Rs[2], horizon=T, start=start)  # takes a's workspace back from the pool
+    assert torch.equal(state_visitation(b).per_step, vb)
+    assert_same_solution(c, soft_value_iteration(Rs[2], horizon=T, start=start, solver="log"), start)
+    fresh_b = soft_value_iteration(Rs[1], horizon=T, start=start)
+    assert torch.equal(state_visitation(fresh_b).per_step, vb)  # same input, recycled buffers: same bits
+
+
+def test_failed_fast_attempt_then_fast_solve():
+    start = torch.tensor([[0, 0]])
+    wide = torch.zeros(1, 8, 8)
+    wide[0, 4:, :] = -200.0  # exp(-200) underflows float32: auto must fall back
+    res = soft_value_iteration(wide, horizon=24, start=start)
+    assert res.solver == "log"
+    with pytest.raises(ValueError, match="solver='linear'"):
+        soft_value_iteration(wide, horizon=24, start=start, solver="linear")
+    R = torch.randn(1, 8, 8, generator=torch.Generator().manual_seed(1))
+    fast = soft_value_iteration(R, horizon=24, start=start)
+    assert fast.solver == "linear"
+    assert_same_solution(fast, soft_value_iteration(R, horizon=24, start=start, solver="log"), start)
+
+
+def test_forward_pass_repeatable_and_thread_safe():
+    g = torch.Generator().manual_seed(2)
+    res = soft_value_iteration(torch.randn(4, 16, 16, generator=g), horizon=30, start=torch.tensor([[8, 8]] * 4))
+    ref = state_visitation(res).per_step.clone()
+    other = torch.tensor([[1, 2], [3, 4], [5, 6], [7, 8]])
+    ref_other = state_visitation(res, start=other).per_step.clone()
+    out: list = [None] * 8
+    errors: list = []
+
+    def work(i):
+        try:
+            out[i] = state_visitation(res, start=other if i % 2 else None).per_step
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(8)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert not errors
+    for i, v in enumerate(out):
+        assert torch.equal(v, ref_other if i % 2 else ref)
+
+
+def test_pool_respects_its_byte_cap(monkeypatch):
+    _workspace.clear()
+    monkeypatch.setattr(_workspace, "_MAX_BYTES", 1 << 20)
+    results = [soft_value_iteration(torch.randn(8, 32, 32), horizon=30) for _ in range(3)]  # ~1.7 MB each
+    del results
+    gc.collect()
+    assert _workspace._idle_bytes <= 1 << 20
+    _workspace.clear()
+    assert _workspace._idle_bytes == 0
