@@ -186,8 +186,8 @@ def linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> Line
     return LinearSolution(ws, key, r0, rescale, T)
 
 
-def linear_forward(sol: LinearSolution, start: torch.Tensor) -> torch.Tensor:
-    """Forward pass of the fast path: ``D`` ``[T + 1, n]``, flat and time-major (a new tensor). No autograd.
+def linear_forward(sol: LinearSolution, start: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Forward pass of the fast path: ``D`` ``[T + 1, n]``, flat and time-major (``out`` or a new tensor).
 
     ``D_{t+1} = y_{t+1} * N^T[D_t / N_t]``. Since ``y_t = X * N_t / m_t`` (``m_t`` the renormalisation, 1 on
     most steps), ``G_t = D_t / N_t`` obeys ``G_{t+1} = X * K_{t+1} / m_{t+1}`` with ``K_{t+1} = N^T[G_t]``, and
@@ -205,7 +205,7 @@ def linear_forward(sol: LinearSolution, start: torch.Tensor) -> torch.Tensor:
     dmin = 1e-30 if dt == torch.float32 else 1e-300
     k0 = g.start_index(start)
     X, Yr, Gr, K = ws.Yr[T], ws.Yr, ws.Gr, ws.K[0]
-    D = torch.empty((T + 1, n), dtype=dt, device=dev)
+    D = torch.empty((T + 1, n), dtype=dt, device=dev) if out is None else out
     Dr = D.unbind(0)  # rows 1..T are written whole by the loop
     Dr[0].zero_()
     Dr[0][k0] = 1.0

@@ -17,7 +17,7 @@ from torch import nn
 from ._checks import check_horizon, check_start, check_valid
 from .loss import maxent_irl_loss, prepare_demo
 from .moves import MOVES_8
-from .soft_vi import soft_value_iteration, state_visitation
+from .soft_vi import soft_value_iteration, visitation_frequency
 
 __all__ = ["DeepMaxEntResult", "LinearMaxEntResult", "feature_counts", "fit_deep_maxent", "fit_linear_maxent"]
 
@@ -201,7 +201,7 @@ def fit_linear_maxent(
         with torch.no_grad():
             r = torch.einsum("bfhw,f->bhw", f, theta)
             res = soft_value_iteration(r, horizon=T, valid=v, moves=moves, start=s)
-            svf = state_visitation(res).svf
+            svf = visitation_frequency(res)
             exp_c = feature_counts(f, visitation=svf)
             counts = demo.counts if idx is None else demo.counts[idx]
             demo_r = torch.where(counts > 0, r * counts, torch.zeros_like(counts)).sum(dim=(1, 2))
@@ -290,7 +290,7 @@ def _fit_linear_grouped(
         with torch.no_grad():
             r = torch.einsum("bfhw,f->bhw", features, theta)
             res = soft_value_iteration(r, horizon=T, valid=vmask, moves=moves, start=st)
-            svf = state_visitation(res).svf
+            svf = visitation_frequency(res)
             exp_c = (feature_counts(features, visitation=svf) * weight[:, None]).sum(0)
             dr = torch.where(demo_reward_counts > 0, r * demo_reward_counts, 0.0).sum()
             loss = ((res.log_z * weight).sum() - dr / N).item()

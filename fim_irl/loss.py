@@ -9,7 +9,7 @@ import torch
 
 from ._checks import check_horizon, check_reward, check_start, check_valid
 from .moves import MOVES_8, moves_tensor
-from .soft_vi import soft_value_iteration, state_visitation
+from .soft_vi import soft_value_iteration, visitation_frequency
 
 __all__ = ["DemoPath", "demo_visitation", "maxent_irl_loss", "prepare_demo"]
 
@@ -129,7 +129,7 @@ class _MaxEntNLL(torch.autograd.Function):
     @staticmethod
     def forward(ctx, reward, valid, start, counts, horizon, moves):  # noqa: D102
         res = soft_value_iteration(reward.detach(), horizon=horizon, valid=valid, moves=moves, start=start)
-        svf = state_visitation(res).svf
+        svf = visitation_frequency(res)
         demo_r = torch.where(counts > 0, reward.detach() * counts, torch.zeros_like(counts)).sum(dim=(1, 2))
         ctx.save_for_backward(svf - counts)
         return res.log_z - demo_r

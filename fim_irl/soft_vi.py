@@ -49,6 +49,7 @@ from typing import NamedTuple
 
 import torch
 
+from . import _workspace
 from ._checks import check_horizon, check_reward, check_start, check_valid
 from ._grid_ops import GutterGrid, gather_shifted, stack_neighbours
 from ._linear import LinearSolution, flush_threshold, linear_forward, linear_solve, underflow_threshold
@@ -450,6 +451,21 @@ def _generic_forward(pi: torch.Tensor, start: torch.Tensor, moves: list[tuple[in
         # mass lands on s + a: out[s'] = X[s' - a]
         Ds.append(sum(gather_shifted(X[:, a], -di, -dj, 0.0) for a, (di, dj) in enumerate(moves)))
     return torch.stack(Ds, dim=0)
+
+
+def visitation_frequency(result: SoftVIResult) -> torch.Tensor:
+    """``[B, H, W]`` SVF of a result from its own start, without keeping ``D`` (for the losses; internal).
+
+    The fast path's per-step ``D`` then lives in a pooled buffer: at 128x128 a fresh one costs more page faults
+    than the pass itself.
+    """
+    lin = result._linear
+    if lin is None or result.start is None or result.reward.device.type != "cpu":
+        return state_visitation(result).svf
+    D = _workspace.empty((result.horizon + 1, lin.geom.n), result.reward.dtype, result.reward.device)
+    svf = lin.geom.interior(linear_forward(lin, result.start, out=D).sum(dim=0)).contiguous()
+    _workspace.give_back(D)
+    return svf
 
 
 def _flat_visitation(D: torch.Tensor, g: GutterGrid) -> Visitation:

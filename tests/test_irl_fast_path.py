@@ -128,3 +128,16 @@ def test_pool_respects_its_byte_cap(monkeypatch):
     assert _workspace._idle_bytes <= 1 << 20
     _workspace.clear()
     assert _workspace._idle_bytes == 0
+
+
+@pytest.mark.parametrize("solver", ["linear", "log"])
+def test_visitation_frequency_equals_state_visitation_svf(solver):
+    from fim_irl.soft_vi import visitation_frequency
+
+    g = torch.Generator().manual_seed(3)
+    res = soft_value_iteration(
+        torch.randn(3, 10, 12, generator=g), horizon=25, start=torch.tensor([[1, 1], [5, 6], [9, 11]]), solver=solver
+    )
+    svf = visitation_frequency(res)
+    assert torch.equal(svf, state_visitation(res).svf)
+    assert torch.equal(visitation_frequency(res), svf)  # the pooled per-step buffer is reused safely
