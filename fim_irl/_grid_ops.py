@@ -45,22 +45,26 @@ def _sum_into(out: torch.Tensor, parts: Sequence[torch.Tensor]) -> None:
 class GutterGrid:
     """Flat, contiguous "gutter" layout of a batch of grids for fast neighbour sums (internal).
 
-    A ``[B, H, W]`` grid is stored as ``[B, Hp, Wp]`` with ``Hp = H + 2p + 1`` (``p + 1`` gutter rows above, ``p``
-    below) and
-    ``Wp = W + p`` (``p`` zero columns on the right), ``p`` = the largest move offset, then flattened to
-    ``B * Hp * Wp``. A move ``(di, dj)`` is then a *flat* shift by ``di * Wp + dj``: a row that runs off the left
-    or right edge lands in a gutter column, one that runs off the top or bottom lands in a gutter row, so every
-    neighbour sum is a handful of contiguous 1-D slice additions over the whole batch at once. Gutter cells are
-    treated as blocked (value ``-inf``, weight 0), which keeps them out of every sum.
+    With ``p`` the largest move offset and ``Wp = W + p``, every grid row is stored as ``Wp`` cells (``p`` gutter
+    columns on the right) and every scene as ``H + p`` rows (``p`` gutter rows below it, which also serve as the
+    rows above the next scene); ``p + 1`` gutter rows come before the first scene. So ``L = (H + p) * Wp`` cells
+    per scene, ``pre = (p + 1) * Wp`` and ``n = pre + B * L`` rounded up to a multiple of 64 (more gutter cells at
+    the end, so that rows of ``[T, n]`` buffers stay 64-byte aligned). A move ``(di, dj)`` is then a *flat* shift
+    by ``di * Wp + dj``: a row that runs off the left or right edge lands in a gutter column, one that runs off
+    the top or bottom lands in a gutter row, so every neighbour sum is a handful of contiguous 1-D slice additions
+    over the whole batch at once. Gutter cells are treated as blocked (value ``-inf``, weight 0), which keeps
+    them out of every sum. Sharing the rows between scenes saves ~5% of the cells at 32x32 (the sums are bound
+    by memory bandwidth, so time follows the cell count).
     """
 
     def __init__(self, B: int, H: int, W: int, moves: list[tuple[int, int]]) -> None:
         self.B, self.H, self.W = B, H, W
         self.p = p = max(1, max(max(abs(di), abs(dj)) for di, dj in moves))
-        self.top = p + 1
-        self.Hp, self.Wp = H + 2 * p + 1, W + p
-        self.L = self.Hp * self.Wp
-        self.n = B * self.L
+        self.Wp = W + p
+        self.pre = (p + 1) * self.Wp  # one row more than p: the written range then starts before cell (0, 0)
+        self.L = (H + p) * self.Wp
+        self.end = self.pre + B * self.L  # gutter cells from here on, up to a multiple of 16 cells
+        self.n = -(-self.end // 64) * 64  # 64-byte aligned rows, also where 2 or 4 threads split them
         self.moves = moves
         dis = sorted({m[0] for m in moves})
         djs = sorted({m[1] for m in moves})
@@ -70,30 +74,31 @@ class GutterGrid:
         self.offsets = [di * self.Wp + dj for di, dj in moves]
         self._scene_base: torch.Tensor | None = None  # [B] flat position of each scene's cell (0, 0), cached
 
+    def scenes(self, flat: torch.Tensor) -> torch.Tensor:
+        """Flat ``[..., n]`` -> ``[..., B, L]``: each scene with its own gutter rows (a view)."""
+        return flat[..., self.pre : self.end].unflatten(-1, (self.B, self.L))
+
     def pad(self, x: torch.Tensor, fill: float) -> torch.Tensor:
-        """``[..., B, H, W]`` -> flat ``[..., B * L]`` with ``fill`` in the gutters (a new contiguous tensor)."""
-        p = self.top
-        lead = x.shape[:-3]
-        out = torch.full((*lead, self.B, self.Hp, self.Wp), fill, dtype=x.dtype, device=x.device)
-        out[..., p : p + self.H, : self.W] = x
-        return out.reshape(*lead, self.n)
+        """``[..., B, H, W]`` -> flat ``[..., n]`` with ``fill`` in the gutters (a new contiguous tensor)."""
+        out = torch.full((*x.shape[:-3], self.n), fill, dtype=x.dtype, device=x.device)
+        self.interior(out).copy_(x)
+        return out
 
     def interior(self, flat: torch.Tensor) -> torch.Tensor:
-        """Flat ``[..., B * L]`` -> the on-grid view ``[..., B, H, W]``."""
-        p = self.top
-        v = flat.view(*flat.shape[:-1], self.B, self.Hp, self.Wp)
-        return v[..., p : p + self.H, : self.W]
+        """Flat ``[..., n]`` -> the on-grid view ``[..., B, H, W]``."""
+        v = self.scenes(flat).unflatten(-1, (self.H + self.p, self.Wp))
+        return v[..., : self.H, : self.W]
 
     def start_index(self, cells: torch.Tensor) -> torch.Tensor:
         """``[B]`` flat positions of one long cell ``(i, j)`` per scene (``cells`` ``[B, 2]``)."""
         base = self._scene_base
         if base is None or base.device != cells.device:
-            base = self._scene_base = torch.arange(self.B, device=cells.device) * self.L + self.top * self.Wp
+            base = self._scene_base = torch.arange(self.B, device=cells.device) * self.L + self.pre
         return torch.add(base, cells[:, 0], alpha=self.Wp).add_(cells[:, 1])
 
     def flat_index(self, b: torch.Tensor, i: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
         """Flat positions of cells ``(b, i, j)`` (any broadcastable integer tensors)."""
-        return b * self.L + (i + self.top) * self.Wp + j
+        return b * self.L + i * self.Wp + j + self.pre
 
     @staticmethod
     def _shift_sum(out: torch.Tensor, x: torch.Tensor, offsets: list[int], lo: int, hi: int) -> None:
@@ -107,9 +112,9 @@ class GutterGrid:
         return q, n - q
 
     def neighbour_sum(self, x: torch.Tensor, out: torch.Tensor, tmp: torch.Tensor, sign: int = 1) -> torch.Tensor:
-        """``out[k] = sum_a x[k + sign * offset_a]`` over on-grid cells (flat ``[B * L]``; ``x`` zero in gutters).
+        """``out[k] = sum_a x[k + sign * offset_a]`` over on-grid cells (flat ``[n]``; ``x`` zero in gutters).
 
-        ``out`` and ``tmp`` are ``[B * L]`` buffers; only ``out[lo:hi]`` (:meth:`written_range`, which covers
+        ``out`` and ``tmp`` are ``[n]`` buffers; only ``out[lo:hi]`` (:meth:`written_range`, which covers
         every on-grid cell) is written, so the rest of ``out`` must be zero already; ``tmp`` needs no init.
         ``sign = -1`` sums over the reversed moves (the transpose, used by the forward pass).
         """

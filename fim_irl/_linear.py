@@ -62,6 +62,7 @@ class LinearWorkspace:
         self.R_interior = g.interior(self.R)  # [B, H, W] view
         self.pen = torch.empty((n,), dtype=dtype, device=device)
         self.Y = torch.empty((T + 1, n), dtype=dtype, device=device)
+        self.Y[T].zero_()
         self.N = torch.zeros((2, n), dtype=dtype, device=device)
         self.G = torch.zeros((2, n), dtype=dtype, device=device)
         self.K = torch.zeros((1, n), dtype=dtype, device=device)
@@ -143,17 +144,18 @@ def linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> Line
     ws = None if key is None else _workspace.take(key)
     if ws is None:
         ws = LinearWorkspace(B, H, W, T, moves, dt, dev)
-    L = ws.geom.L
+    g = ws.geom
     R, pen, chk = ws.R, ws.pen, ws.chk
     ws.R_interior.copy_(Rm)
     torch.eq(R, NEG_INF, out=pen)
-    r0 = R.view(B, L).amax(dim=1, keepdim=True).nan_to_num_(neginf=0.0)  # [B, 1]
+    r0 = g.scenes(R).amax(dim=1, keepdim=True).nan_to_num_(neginf=0.0)  # [B, 1]
     flush = flush_threshold(dt)
     floor = math.exp(flush)
     X = ws.Yr[T]  # y_T = exp(R - r0)
-    torch.sub(R.view(B, L), r0, out=X.view(B, L))
-    torch.nn.functional.threshold_(X, flush, NEG_INF)
-    X.exp_()
+    Xs = g.scenes(X)  # X's rows before the first scene stay 0 from the workspace's construction on
+    torch.sub(g.scenes(R), r0, out=Xs)
+    torch.nn.functional.threshold_(Xs, flush, NEG_INF)
+    Xs.exp_()
     # growth between renormalisations <= 9^every (9^16 = 2e15, far from float32's 3e38); each costs ~6 ops
     every = 16 if dt == torch.float32 else 64
     rescale = {}
@@ -169,7 +171,7 @@ def linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> Line
         Yt = Yr[t]
         torch.mul(Nr[r], X, out=Yt)
         if t > 0 and (T - t) % every == 0:
-            Yv = Yt.view(B, L)
+            Yv = g.scenes(Yt)
             mx = Yv.amax(dim=1, keepdim=True).clamp_min_(floor)  # a scene below the floor fails the check
             Yv.div_(mx)
             rescale[t] = mx
@@ -200,7 +202,7 @@ def linear_forward(sol: LinearSolution, start: torch.Tensor, out: torch.Tensor |
     ws = sol.ws
     g = ws.geom
     T = sol.horizon
-    B, L, n = g.B, g.L, g.n
+    n = g.n
     dt, dev = ws.Y.dtype, ws.Y.device
     dmin = 1e-30 if dt == torch.float32 else 1e-300
     k0 = g.start_index(start)
@@ -219,7 +221,7 @@ def linear_forward(sol: LinearSolution, start: torch.Tensor, out: torch.Tensor |
             torch.mul(K, X, out=Gn)
             m = sol.rescale.get(t + 1)
             if m is not None:
-                Gn.view(B, L).div_(m)
+                g.scenes(Gn).div_(m)
             if t % 4 == 3:  # flush values < 1e-30: no subnormals piling up at the frontier
                 torch.nn.functional.threshold_(Gn, dmin, 0.0)
             torch.mul(K, Yr[t + 1], out=Dr[t + 1])

@@ -115,9 +115,9 @@ class SoftVIResult:
         """``[T + 1, B, H, W]`` values ``V_t`` (time-major; built on first access for the linear path)."""
         if self._values_tm is None:
             lin = self._linear
-            B = self.reward.shape[0]
-            V = lin.y.log().view(self.horizon + 1, B, -1).add_(lin.logc)
-            self._values_tm = lin.geom.interior(V.view(self.horizon + 1, -1))
+            V = lin.y.log()
+            lin.geom.scenes(V).add_(lin.logc)
+            self._values_tm = lin.geom.interior(V)
         return self._values_tm
 
     @property
@@ -266,7 +266,7 @@ def _lean_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Lean
     B, H, W = Rm.shape
     dt, dev = Rm.dtype, Rm.device
     g = GutterGrid(B, H, W, moves)
-    n, L = g.n, g.L
+    n = g.n
     R = g.pad(Rm, NEG_INF)  # [n]
     V = torch.empty((T + 1, n), dtype=dt, device=dev)
     E = torch.empty((T, n), dtype=dt, device=dev)
@@ -274,6 +274,8 @@ def _lean_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Lean
     S = torch.zeros(n, dtype=dt, device=dev)
     tmp = torch.zeros(n, dtype=dt, device=dev)
     V[T] = R
+    E[:, : g.pre] = NEG_INF  # exp'd to 0 in place below; the loop only writes the scenes' part of E
+    E[:, g.end :] = NEG_INF
     ok = torch.isfinite(R)
     okpen = (~ok).to(dt)  # +1 where a cell is never occupied with positive probability: keeps D / N finite
     tiny = math.exp(-underflow_threshold(dt))
@@ -282,14 +284,14 @@ def _lean_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> _Lean
     flagged: list = [None] * T
     for t in range(T - 1, -1, -1):
         Vn, Vt, Et, Nt = V[t + 1], V[t], E[t], norm[t]
-        m = Vn.view(B, L).amax(dim=1, keepdim=True).nan_to_num_(neginf=0.0)  # [B, 1]
-        torch.sub(Vn.view(B, L), m, out=Et.view(B, L))
+        m = g.scenes(Vn).amax(dim=1, keepdim=True).nan_to_num_(neginf=0.0)  # [B, 1]
+        torch.sub(g.scenes(Vn), m, out=g.scenes(Et))
         torch.nn.functional.threshold_(Et, flush, NEG_INF)  # no subnormals; dropped terms < e^-25 relative
         Et.exp_()
         g.neighbour_sum(Et, S, tmp)
         torch.log(S, out=Vt)
         Vt.add_(R)
-        Vt.view(B, L).add_(m)
+        g.scenes(Vt).add_(m)
         torch.add(S, okpen, out=Nt)
         if float(Nt.amin()) < tiny:  # some cells underflowed relative to m_t: solve them exactly
             (k,) = ((Nt < tiny) & ok).nonzero(as_tuple=True)
