@@ -20,31 +20,37 @@ import torch
 
 _MAX_BYTES = 256 * 2**20  # at most this much is kept idle
 _lock = threading.Lock()
-_free: dict[Hashable, list[object]] = {}
+_idle: list[tuple[Hashable, object, int]] = []  # (key, item, bytes), least recently returned first
 _idle_bytes = 0
 
 
 def take(key: Hashable) -> object | None:
-    """An idle pooled item stored under ``key``, or None."""
+    """The most recently returned idle item stored under ``key``, or None."""
     global _idle_bytes
     with _lock:
-        lst = _free.get(key)
-        if not lst:
-            return None
-        item = lst.pop()
-        _idle_bytes -= _nbytes(item)
-        return item
+        for k in range(len(_idle) - 1, -1, -1):
+            if _idle[k][0] == key:
+                _, item, nbytes = _idle.pop(k)
+                _idle_bytes -= nbytes
+                return item
+    return None
 
 
 def put(key: Hashable, item: object) -> None:
-    """Keep ``item`` under ``key`` for reuse (dropped when the pool is full). ``item`` must have ``nbytes``."""
+    """Keep ``item`` under ``key`` for reuse. ``item`` must be a tensor or have ``nbytes``.
+
+    When the pool would exceed its cap, the least recently returned items are dropped first (the shapes in use
+    now are the likely next ones); an item larger than the whole cap is not kept.
+    """
     global _idle_bytes
     nbytes = _nbytes(item)
+    if nbytes > _MAX_BYTES:
+        return
     with _lock:
-        if _idle_bytes + nbytes > _MAX_BYTES:
-            return
-        _free.setdefault(key, []).append(item)
+        _idle.append((key, item, nbytes))
         _idle_bytes += nbytes
+        while _idle_bytes > _MAX_BYTES:
+            _idle_bytes -= _idle.pop(0)[2]
 
 
 def _nbytes(item: object) -> int:
@@ -83,5 +89,5 @@ def clear() -> None:
     """Drop every idle buffer."""
     global _idle_bytes
     with _lock:
-        _free.clear()
+        _idle.clear()
         _idle_bytes = 0

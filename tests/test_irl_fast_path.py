@@ -141,3 +141,20 @@ def test_visitation_frequency_equals_state_visitation_svf(solver):
     svf = visitation_frequency(res)
     assert torch.equal(svf, state_visitation(res).svf)
     assert torch.equal(visitation_frequency(res), svf)  # the pooled per-step buffer is reused safely
+
+
+def test_pool_drops_least_recently_returned_first(monkeypatch):
+    _workspace.clear()
+    monkeypatch.setattr(_workspace, "_MAX_BYTES", 3 * 4096)
+    a, b, c = (torch.empty(1024) for _ in range(3))  # 4 kB each
+    big = torch.empty(4 * 1024)
+    _workspace.put("a", a)
+    _workspace.put("b", b)
+    _workspace.put("big", big)  # larger than the cap: not kept, nothing dropped for it
+    assert _workspace._idle_bytes == 2 * 4096
+    _workspace.put("c", c)
+    _workspace.put("a2", torch.empty(1024))  # over the cap: "a" (the oldest) goes
+    assert _workspace.take("a") is None
+    assert _workspace.take("b") is b and _workspace.take("c") is c
+    assert _workspace.take("big") is None
+    _workspace.clear()
