@@ -53,8 +53,7 @@ class GutterGrid:
     by ``di * Wp + dj``: a row that runs off the left or right edge lands in a gutter column, one that runs off
     the top or bottom lands in a gutter row, so every neighbour sum is a handful of contiguous 1-D slice additions
     over the whole batch at once. Gutter cells are treated as blocked (value ``-inf``, weight 0), which keeps
-    them out of every sum. Sharing the rows between scenes saves ~5% of the cells at 32x32 (the sums are bound
-    by memory bandwidth, so time follows the cell count).
+    them out of every sum. Sharing the rows between scenes saves ~5% of the cells at 32x32 (~2% of the time).
     """
 
     def __init__(self, B: int, H: int, W: int, moves: list[tuple[int, int]]) -> None:
@@ -63,7 +62,7 @@ class GutterGrid:
         self.Wp = W + p
         self.pre = (p + 1) * self.Wp  # one row more than p: the written range then starts before cell (0, 0)
         self.L = (H + p) * self.Wp
-        self.end = self.pre + B * self.L  # gutter cells from here on, up to a multiple of 16 cells
+        self.end = self.pre + B * self.L  # gutter cells from here on, up to a multiple of 64 cells
         self.n = -(-self.end // 64) * 64  # 64-byte aligned rows, also where 2 or 4 threads split them
         self.moves = moves
         dis = sorted({m[0] for m in moves})

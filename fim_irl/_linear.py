@@ -5,9 +5,9 @@ See :mod:`fim_irl.soft_vi` for the recursion. Here ``y_t = exp(V_t - c_t)`` obey
 scene is divided by its maximum ``m_t`` and ``log m_t`` joins ``c``. Everything is time-major and flat in the
 :class:`~fim_irl._grid_ops.GutterGrid` layout.
 
-At 32x32 a time step is ~5 ops of ~5 us each, so building the loop's ~200 strided views per solve would cost
-about a fifth of the solve: :class:`LinearWorkspace` holds the buffers together with their prebuilt views and
-goes back to the :mod:`~fim_irl._workspace` pool when the result that owns it dies.
+At 32x32 a time step is ~5 ops of ~4-5 us each, and building the loops' ~200 strided views took ~0.1 ms per
+pass: :class:`LinearWorkspace` holds the buffers together with their prebuilt views and goes back to the
+:mod:`~fim_irl._workspace` pool when the result that owns it dies.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ class LinearWorkspace:
         Y: ``[T + 1, n]`` ``y_t`` (0 on ``-inf`` cells).
         N: ``[2, n]`` backward neighbour sums: row 0 ends up holding ``N_0``, row 1 every later step's.
         G: ``[2, n]`` the forward pass's ``G_t`` (ping-pong).
-        K: ``[n]`` the forward pass's ``N^T[G_t]``.
+        K: ``[1, n]`` the forward pass's ``N^T[G_t]``.
         tmp, chk: ``[n]`` scratch (the neighbour sums' first pass; the underflow checks).
         lock: Held by a forward pass (it writes ``G``, ``K`` and ``tmp``).
 
@@ -72,7 +72,7 @@ class LinearWorkspace:
         self.forward = StepNeighbourSums(g, self.G, self.K, self.tmp, sign=-1)
         self.Yr, self.Nr, self.Gr = self.Y.unbind(0), self.N.unbind(0), self.G.unbind(0)
         self.lock = threading.Lock()
-        self.nbytes = (T + 11) * n * self.Y.element_size()
+        self.nbytes = (T + 10) * n * self.Y.element_size()  # Y, N, G, K, R, pen, tmp, chk
 
     @staticmethod
     def key(B: int, H: int, W: int, T: int, moves: list[tuple[int, int]], dtype, device) -> tuple:
