@@ -54,12 +54,12 @@ class LinearWorkspace:
     The neighbour sums only write their written range, so ``N`` and ``K`` are zero outside it forever.
     """
 
+    _BUFFERS = ("R", "pen", "Y", "N", "G", "K", "tmp", "chk")
+
     def __init__(self, B: int, H: int, W: int, T: int, moves: list[tuple[int, int]], dtype, device) -> None:
-        g = GutterGrid(B, H, W, moves)
-        n = g.n
-        self.geom = g
+        self.shape = (B, H, W, T, list(moves))
+        n = GutterGrid(B, H, W, moves).n
         self.R = torch.full((n,), NEG_INF, dtype=dtype, device=device)
-        self.R_interior = g.interior(self.R)  # [B, H, W] view
         self.pen = torch.empty((n,), dtype=dtype, device=device)
         self.Y = torch.empty((T + 1, n), dtype=dtype, device=device)
         self.Y[T].zero_()
@@ -68,11 +68,25 @@ class LinearWorkspace:
         self.K = torch.zeros((1, n), dtype=dtype, device=device)
         self.tmp = torch.empty((n,), dtype=dtype, device=device)
         self.chk = torch.empty((n,), dtype=dtype, device=device)
+        self._build_views()
+
+    def _build_views(self) -> None:
+        B, H, W, T, moves = self.shape
+        g = self.geom = GutterGrid(B, H, W, moves)
+        self.R_interior = g.interior(self.R)  # [B, H, W] view
         self.backward = StepNeighbourSums(g, self.Y, self.N, self.tmp)
         self.forward = StepNeighbourSums(g, self.G, self.K, self.tmp, sign=-1)
         self.Yr, self.Nr, self.Gr = self.Y.unbind(0), self.N.unbind(0), self.G.unbind(0)
         self.lock = threading.Lock()
-        self.nbytes = (T + 10) * n * self.Y.element_size()  # Y, N, G, K, R, pen, tmp, chk
+        self.nbytes = sum(getattr(self, b).numel() for b in self._BUFFERS) * self.Y.element_size()
+
+    def __getstate__(self) -> dict:
+        """Pickle / deepcopy the buffers only (views and the lock are rebuilt)."""
+        return {"shape": self.shape, **{b: getattr(self, b) for b in self._BUFFERS}}
+
+    def __setstate__(self, state: dict) -> None:  # noqa: D105
+        self.__dict__.update(state)
+        self._build_views()
 
     @staticmethod
     def key(B: int, H: int, W: int, T: int, moves: list[tuple[int, int]], dtype, device) -> tuple:

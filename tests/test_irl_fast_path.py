@@ -158,3 +158,16 @@ def test_pool_drops_least_recently_returned_first(monkeypatch):
     assert _workspace.take("b") is b and _workspace.take("c") is c
     assert _workspace.take("big") is None
     _workspace.clear()
+
+
+def test_fast_result_survives_deepcopy_and_pickle():
+    import copy
+    import pickle
+
+    g = torch.Generator().manual_seed(4)
+    res = soft_value_iteration(torch.randn(2, 9, 9, generator=g), horizon=20, start=torch.tensor([[4, 4], [0, 8]]))
+    ref = state_visitation(res).per_step
+    for twin in (copy.deepcopy(res), pickle.loads(pickle.dumps(res))):
+        assert twin.solver == "linear"
+        assert torch.equal(state_visitation(twin).per_step, ref)
+        assert torch.equal(twin.log_z, res.log_z) and torch.equal(twin.values, res.values)
