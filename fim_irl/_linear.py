@@ -240,3 +240,43 @@ def linear_forward(sol: LinearSolution, start: torch.Tensor, out: torch.Tensor |
                 torch.nn.functional.threshold_(Gn, dmin, 0.0)
             torch.mul(K, Yr[t + 1], out=Dr[t + 1])
     return D
+
+
+def linear_sample(
+    sol: LinearSolution, start: torch.Tensor, num_samples: int, generator: torch.Generator | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rollouts on the fast path: ``(cells [B, L, T + 1, 2], actions [B, L, T], log_prob [B, L] float64)``.
+
+    ``pi_t(a | s) = y_{t+1}(s + a) / N_t(s)`` with ``N_t(s) = sum_a y_{t+1}(s + a)``, so the walkers sample from
+    the CDF of the gathered ``y_{t+1}`` directly (scaled by ``N_t``, the same draw as the normalised CDF up to
+    rounding), and move as flat gutter positions (a flat offset per move); cells are formed once at the end.
+    One uniform draw per path and step, in the same order as the generic sampler. The caller checked ``start``.
+    """
+    ws = sol.ws
+    g = ws.geom
+    T, B, L = sol.horizon, g.B, num_samples
+    Y = ws.Yr
+    dev, dt = ws.Y.device, ws.Y.dtype
+    offs = torch.tensor(g.offsets, device=dev)  # [A]
+    arange_a = torch.arange(len(g.offsets), device=dev)
+    ks = torch.empty((T + 1, B, L), dtype=torch.long, device=dev)  # flat positions, time-major
+    acts = torch.empty((T, B, L), dtype=torch.long, device=dev)
+    k = ks[0]
+    k.copy_(g.start_index(start)[:, None].expand(B, L))
+    log_prob = torch.zeros((B, L), dtype=torch.float64, device=dev)
+    for t in range(T):
+        yn = Y[t + 1][k[..., None] + offs]  # [B, L, A]: unnormalised pi; gutters and blocked cells hold 0
+        cdf = yn.cumsum(dim=-1)
+        total = cdf[..., -1:]  # N_t(s)
+        if t == 0 and bool((total <= 0).any()):
+            b = int((total[..., 0] <= 0).any(dim=1).nonzero()[0, 0])
+            raise ValueError(f"start of scene {b} has log Z = -inf: no path of positive probability to sample")
+        u = torch.rand((B, L, 1), generator=generator, device=dev, dtype=dt) * total
+        # first action whose CDF exceeds u; never past the last action of positive probability (rounding guard)
+        last_pos = torch.where(yn > 0, arange_a, -1).amax(dim=-1)
+        a = torch.minimum((cdf <= u).sum(dim=-1), last_pos, out=acts[t])
+        log_prob += (yn.gather(-1, a[..., None]) / total).log_()[..., 0]
+        k = torch.add(k, offs[a], out=ks[t + 1])
+    rel = ks - (torch.arange(B, device=dev) * g.L + g.pre)[:, None]  # [T + 1, B, L] position within its scene
+    cells = torch.stack((rel // g.Wp, rel % g.Wp), dim=-1).permute(1, 2, 0, 3).contiguous()
+    return cells, acts.permute(1, 2, 0).contiguous(), log_prob

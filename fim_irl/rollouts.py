@@ -10,6 +10,7 @@ import torch
 
 from ._checks import check_horizon, check_reward, check_start, check_valid
 from ._grid_ops import stack_neighbours
+from ._linear import linear_sample
 from .moves import MOVES_4, MOVES_8, moves_tensor
 from .soft_vi import SoftVIResult, _moves_list, soft_value_iteration
 
@@ -157,6 +158,11 @@ def sample_rollouts(
     if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
         raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}")
     L = num_samples
+    dt = policy.dtype if isinstance(policy, torch.Tensor) else policy.reward.dtype
+    if isinstance(policy, SoftVIResult) and policy._linear is not None:  # ~2x fewer ops per step
+        cells, actions, log_prob = linear_sample(policy._linear, st, L, generator)
+        positions = None if to_metres is None else _apply_to_metres(to_metres, cells)
+        return Rollouts(cells=cells, actions=actions, log_prob=log_prob.to(dt), positions=positions)
     mvt = torch.tensor(mv, device=dev)
     arange_a = torch.arange(len(mv), device=dev)
     cells = torch.empty((B, L, T + 1, 2), dtype=torch.long, device=dev)
@@ -181,7 +187,6 @@ def sample_rollouts(
         cur = cur + mvt[a]
         cells[:, :, t + 1] = cur
     positions = None if to_metres is None else _apply_to_metres(to_metres, cells)
-    dt = policy.dtype if isinstance(policy, torch.Tensor) else policy.reward.dtype
     return Rollouts(cells=cells, actions=actions, log_prob=log_prob.to(dt), positions=positions)
 
 

@@ -171,3 +171,22 @@ def test_fast_result_survives_deepcopy_and_pickle():
         assert twin.solver == "linear"
         assert torch.equal(state_visitation(twin).per_step, ref)
         assert torch.equal(twin.log_z, res.log_z) and torch.equal(twin.values, res.values)
+
+
+@pytest.mark.parametrize("seed", [0, 2, 3, 6, 8, 11])
+def test_fast_sampler_matches_explicit_policy_sampler(seed):
+    from fim_irl import sample_rollouts
+
+    R, valid, start, T, moves = random_mdp(seed)
+    res = soft_value_iteration(R, horizon=T, valid=valid, moves=moves, start=start)
+    assert res.solver == "linear"
+    fast = sample_rollouts(res, num_samples=200, generator=torch.Generator().manual_seed(seed))
+    slow = sample_rollouts(
+        res.policy, start=start, moves=moves, num_samples=200, generator=torch.Generator().manual_seed(seed)
+    )
+    same = (fast.cells == slow.cells).all(-1).all(-1)  # [B, L] whole paths
+    assert same.float().mean() > 0.99  # the same draws invert the same CDF, up to rounding at its steps
+    assert torch.equal(fast.actions[same], slow.actions[same])
+    tol = dict(rtol=1e-4, atol=1e-4) if R.dtype == torch.float32 else dict(rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(fast.log_prob[same], slow.log_prob[same], **tol)
+    assert fast.cells.is_contiguous() and fast.actions.is_contiguous() and fast.log_prob.dtype == R.dtype
