@@ -33,6 +33,17 @@ def flush_threshold(dtype: torch.dtype) -> float:
     return -85.0 if dtype == torch.float32 else -700.0
 
 
+def renorm_every(num_moves: int, dtype: torch.dtype) -> int:
+    """Steps between renormalisations for ``A = num_moves`` moves.
+
+    ``y`` grows at most ``A``-fold per step, so ``A^every`` stays below ``2e15`` (float32; ``2e61`` float64): far
+    from overflow, and the forward pass's flush bound holds. 16 (float32) / 64 (float64) for :data:`MOVES_8`;
+    fewer for large custom move sets (e.g. 8 for a 9x9 box).
+    """
+    limit, cap = (35.2, 16) if dtype == torch.float32 else (141.4, 64)  # log(2e15), log(2e61)
+    return max(1, min(cap, int(limit / math.log(max(num_moves, 2)))))
+
+
 class LinearWorkspace:
     """Buffers and prebuilt time-loop views of the fast path for one ``(B, H, W, T, moves, dtype, device)``.
 
@@ -170,8 +181,7 @@ def linear_solve(Rm: torch.Tensor, T: int, moves: list[tuple[int, int]]) -> Line
     torch.sub(g.scenes(R), r0, out=Xs)
     torch.nn.functional.threshold_(Xs, flush, NEG_INF)
     Xs.exp_()
-    # growth between renormalisations <= 9^every (9^16 = 2e15, far from float32's 3e38); each costs ~6 ops
-    every = 16 if dt == torch.float32 else 64
+    every = renorm_every(len(moves), dt)
     rescale = {}
     step, Yr, Nr = ws.backward, ws.Yr, ws.Nr
 
@@ -210,8 +220,9 @@ def linear_forward(sol: LinearSolution, start: torch.Tensor, out: torch.Tensor |
     ``D_{t+1} = G_{t+1} * N_{t+1} = K_{t+1} * y_{t+1}``: one neighbour sum and two multiplies per step, no
     division, and no ``N_t`` but ``N_0`` (for ``G_0``). ``G_t <= 1 / N_t <= exp(85)`` on reachable cells
     (float32), so it cannot overflow. ``G`` is flushed below ``1e-30`` every 4th step (no subnormals at its
-    frontier): a flushed cell held ``D = G * N < 1e-30 * 9^17 ~ 2e-14`` (float32; ``N <= 9^17`` between
-    renormalisations), far below float32 rounding of the visitation.
+    frontier): a flushed cell held ``D = G * N < 1e-30 * A * 2e15 ~ 2e-14 A`` (float32; ``N <= A * 2e15`` between
+    renormalisations, see :func:`renorm_every`), far below float32 rounding of the visitation. A start with
+    ``log Z = -inf`` gets ``D_t = 0`` for ``t >= 1``.
     """
     ws = sol.ws
     g = ws.geom
@@ -227,7 +238,9 @@ def linear_forward(sol: LinearSolution, start: torch.Tensor, out: torch.Tensor |
     Dr[0][k0] = 1.0
     with ws.lock:
         Gr[0].zero_()
-        Gr[0][k0] = ws.Nr[0][k0].reciprocal()
+        # G_0 = D_0 / N_0; a start with y_0 = 0 (log Z = -inf) sends nothing on (and no inf * 0 = NaN)
+        n0 = ws.Nr[0][k0]
+        Gr[0][k0] = torch.where(ws.Yr[0][k0] > 0, n0.reciprocal(), 0.0)
         step = ws.forward
         for t in range(T):
             step(t % 2, 0)
@@ -261,16 +274,18 @@ def linear_sample(
     arange_a = torch.arange(len(g.offsets), device=dev)
     ks = torch.empty((T + 1, B, L), dtype=torch.long, device=dev)  # flat positions, time-major
     acts = torch.empty((T, B, L), dtype=torch.long, device=dev)
+    k0 = g.start_index(start)
+    dead = Y[0][k0] <= 0  # [B]: log Z = -inf
+    if bool(dead.any()):
+        b = int(dead.nonzero()[0, 0])
+        raise ValueError(f"start of scene {b} has log Z = -inf: no path of positive probability to sample")
     k = ks[0]
-    k.copy_(g.start_index(start)[:, None].expand(B, L))
+    k.copy_(k0[:, None].expand(B, L))
     log_prob = torch.zeros((B, L), dtype=torch.float64, device=dev)
     for t in range(T):
         yn = Y[t + 1][k[..., None] + offs]  # [B, L, A]: unnormalised pi; gutters and blocked cells hold 0
         cdf = yn.cumsum(dim=-1)
-        total = cdf[..., -1:]  # N_t(s)
-        if t == 0 and bool((total <= 0).any()):
-            b = int((total[..., 0] <= 0).any(dim=1).nonzero()[0, 0])
-            raise ValueError(f"start of scene {b} has log Z = -inf: no path of positive probability to sample")
+        total = cdf[..., -1:]  # N_t(s) > 0: walkers only reach cells with y_t > 0
         u = torch.rand((B, L, 1), generator=generator, device=dev, dtype=dt) * total
         # first action whose CDF exceeds u; never past the last action of positive probability (rounding guard)
         last_pos = torch.where(yn > 0, arange_a, -1).amax(dim=-1)

@@ -19,7 +19,9 @@ from collections.abc import Hashable
 import torch
 
 _MAX_BYTES = 256 * 2**20  # at most this much is kept idle
-_lock = threading.Lock()
+_MAX_ITEMS = 256  # and at most this many items (take() scans them)
+# reentrant: a result's finaliser (put) can run from a garbage collection triggered inside take() or put()
+_lock = threading.RLock()
 _idle: list[tuple[Hashable, object, int]] = []  # (key, item, bytes), least recently returned first
 _idle_bytes = 0
 
@@ -39,7 +41,7 @@ def take(key: Hashable) -> object | None:
 def put(key: Hashable, item: object) -> None:
     """Keep ``item`` under ``key`` for reuse. ``item`` must be a tensor or have ``nbytes``.
 
-    When the pool would exceed its cap, the least recently returned items are dropped first (the shapes in use
+    When the pool would exceed its caps, the least recently returned items are dropped first (the shapes in use
     now are the likely next ones); an item larger than the whole cap is not kept.
     """
     global _idle_bytes
@@ -49,7 +51,7 @@ def put(key: Hashable, item: object) -> None:
     with _lock:
         _idle.append((key, item, nbytes))
         _idle_bytes += nbytes
-        while _idle_bytes > _MAX_BYTES:
+        while _idle_bytes > _MAX_BYTES or len(_idle) > _MAX_ITEMS:
             _idle_bytes -= _idle.pop(0)[2]
 
 

@@ -6,7 +6,7 @@ import threading
 import pytest
 import torch
 
-from fim_irl import MOVES_4, MOVES_8, _workspace, soft_value_iteration, state_visitation
+from fim_irl import MOVES_4, MOVES_8, _workspace, sample_rollouts, soft_value_iteration, state_visitation
 
 
 def random_mdp(seed: int):
@@ -175,8 +175,6 @@ def test_fast_result_survives_deepcopy_and_pickle():
 
 @pytest.mark.parametrize("seed", [0, 2, 3, 6, 8, 11])
 def test_fast_sampler_matches_explicit_policy_sampler(seed):
-    from fim_irl import sample_rollouts
-
     R, valid, start, T, moves = random_mdp(seed)
     res = soft_value_iteration(R, horizon=T, valid=valid, moves=moves, start=start)
     assert res.solver == "linear"
@@ -190,3 +188,70 @@ def test_fast_sampler_matches_explicit_policy_sampler(seed):
     tol = dict(rtol=1e-4, atol=1e-4) if R.dtype == torch.float32 else dict(rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(fast.log_prob[same], slow.log_prob[same], **tol)
     assert fast.cells.is_contiguous() and fast.actions.is_contiguous() and fast.log_prob.dtype == R.dtype
+
+
+@pytest.mark.parametrize("horizon", [4, 6, 20])
+def test_dead_start_stays_in_its_scene(horizon):
+    """A start with log Z = -inf must not put NaN into the other scenes (their gutter rows are shared)."""
+    R = torch.zeros(3, 5, 5)
+    R[0] = float("-inf")  # a whole scene forbidden
+    R[1, :3, :3] = float("-inf")  # a start ringed by forbidden cells
+    start = torch.tensor([[1, 1], [0, 0], [2, 2]])
+    for solver in ("auto", "log"):
+        res = soft_value_iteration(R, horizon=horizon, start=start, solver=solver)
+        D = state_visitation(res).per_step
+        assert res.log_z[:2].eq(float("-inf")).all() and torch.isfinite(res.log_z[2])
+        assert not D.isnan().any()
+        torch.testing.assert_close(D[2].sum(dim=(1, 2)), torch.ones(horizon + 1))
+        assert D[:2, 1:].eq(0).all()  # nothing leaves a dead start
+
+
+def test_rollouts_refuse_a_start_on_a_forbidden_reward_cell():
+    R = torch.zeros(1, 4, 4)
+    R[0, 1, 1] = float("-inf")  # allowed by `valid`, but no path through it has positive probability
+    for solver in ("auto", "log"):
+        res = soft_value_iteration(R, horizon=4, start=torch.tensor([[1, 1]]), solver=solver)
+        with pytest.raises(ValueError, match="log Z = -inf"):
+            sample_rollouts(res, num_samples=3, generator=torch.Generator().manual_seed(0))
+
+
+@pytest.mark.parametrize("k", [3, 4, 8])
+def test_large_box_move_sets_keep_their_mass(k):
+    """(2k+1)^2 moves grow y faster than 9 per step: renormalisation must come sooner, or mass is flushed."""
+    moves = [(i, j) for i in range(-k, k + 1) for j in range(-k, k + 1)]
+    R = torch.zeros(1, 40, 40)
+    start = torch.tensor([[20, 20]])
+    for T in (16, 24, 40):
+        fast = soft_value_iteration(R, horizon=T, moves=moves, start=start)
+        ref = soft_value_iteration(R, horizon=T, moves=moves, start=start, solver="log")
+        assert fast.solver == "linear"
+        torch.testing.assert_close(fast.log_z, ref.log_z, rtol=1e-5, atol=1e-4)
+        D = state_visitation(fast).per_step
+        torch.testing.assert_close(D.sum(dim=(2, 3)), torch.ones(1, T + 1), rtol=0, atol=1e-5)
+        torch.testing.assert_close(D, state_visitation(ref).per_step, rtol=0, atol=1e-6)
+
+
+def test_pool_caps_its_item_count(monkeypatch):
+    _workspace.clear()
+    monkeypatch.setattr(_workspace, "_MAX_ITEMS", 4)
+    for i in range(10):
+        _workspace.put(("tiny", i), torch.empty(1))
+    assert len(_workspace._idle) == 4 and _workspace.take(("tiny", 0)) is None
+    assert _workspace.take(("tiny", 9)) is not None
+    _workspace.clear()
+
+
+def test_pool_lock_is_reentrant():
+    """A result's finaliser may run (and call put) from a garbage collection inside take() or put()."""
+    done = threading.Event()
+
+    def work():
+        with _workspace._lock:
+            _workspace.put(("reentrant",), torch.empty(4))
+            assert _workspace.take(("reentrant",)) is not None
+        done.set()
+
+    th = threading.Thread(target=work, daemon=True)
+    th.start()
+    th.join(timeout=10)
+    assert done.is_set()
