@@ -6,8 +6,8 @@ private buffers (never exposed to callers) from this pool and give them back whe
 :class:`~fim_irl.SoftVIResult` keeps, when that result is garbage-collected. Buffers from the pool hold garbage.
 
 Besides plain tensors (:func:`empty`), the pool keeps whole workspace objects (:func:`take` / :func:`put`): a
-set of buffers together with the strided views the solver's time loop uses, which cost as much to build as
-the loop's arithmetic at small grids.
+set of buffers together with the strided views the solver's time loops use (building them took ~0.1 ms per pass
+at 32x32, about a tenth of the pass).
 """
 
 from __future__ import annotations
