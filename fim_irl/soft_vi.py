@@ -35,9 +35,9 @@ slice additions over the whole batch. No dense transition matrix and no ``[B, A,
 The forward pass uses the same factorisation: ``D_{t+1} = y_{t+1} * N^T[D_t / N_t]``.
 
 Memory (lean by design): the fast path stores one ``[T + 1, B, H, W]`` array (``y``) plus a few per-step rows,
-e.g. 128x128, B=32, T=30, float32: ~70 MB; the log path stores three. The visitation adds its output ``D``. The
-full policy ``pi [B, T, A, H, W]`` (~570 MB there) is only built when :attr:`SoftVIResult.policy` is read;
-rollouts and visitation never need it.
+e.g. 128x128, B=32, T=30, float32: ~85 MB (66 MB of it ``y``); the log path stores three such arrays. The
+visitation adds its output ``D``. The full policy ``pi [B, T, A, H, W]`` (~570 MB there) is only built when
+:attr:`SoftVIResult.policy` is read; rollouts and visitation never need it.
 """
 
 from __future__ import annotations
