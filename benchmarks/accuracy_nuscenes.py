@@ -276,14 +276,7 @@ def score(
 # ----------------------------------------------------------------------------------------------------- machine
 def machine_info() -> dict[str, Any]:
     """CPU, cores, torch, threads, load average, UTC date, git commit (and whether the tree had changes)."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from model_speed import cpu_name  # benchmarks/ is on sys.path when run as a script or from the tests
 
     def git(*args: str) -> str:
         try:
@@ -293,7 +286,7 @@ def machine_info() -> dict[str, Any]:
 
     return {
         "date_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M"),
-        "cpu": cpu,
+        "cpu": cpu_name(),
         "cores": os.cpu_count(),
         "python": platform.python_version(),
         "torch": torch.__version__,

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -330,12 +329,9 @@ def main() -> None:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     threads = torch.get_num_threads()
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next(line.split(":", 1)[1].strip() for line in fh if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
+    from model_speed import cpu_name
+
+    cpu = cpu_name()
     header = (
         f"{datetime.date.today().isoformat()}, {os.cpu_count()}-core CPU ({cpu}), torch {torch.__version__} "
         f"with {threads} intra-op threads, numpy {np.__version__} (BLAS threads: "
