@@ -104,16 +104,10 @@ class GutterGrid:
         """``out[k] = sum_d x[k + d]`` for ``lo <= k < hi``."""
         _sum_into(out[lo:hi], [x[lo + d : hi + d] for d in offsets])
 
-    def written_range(self) -> tuple[int, int]:
-        """``(lo, hi)``: the flat range :meth:`neighbour_sum` writes."""
-        n, p, Wp = self.n, self.p, self.Wp
-        q = p * Wp + p
-        return q, n - q
-
     def neighbour_sum(self, x: torch.Tensor, out: torch.Tensor, tmp: torch.Tensor, sign: int = 1) -> torch.Tensor:
         """``out[k] = sum_a x[k + sign * offset_a]`` over on-grid cells (flat ``[n]``; ``x`` zero in gutters).
 
-        ``out`` and ``tmp`` are ``[n]`` buffers; only ``out[lo:hi]`` (:meth:`written_range`, which covers
+        ``out`` and ``tmp`` are ``[n]`` buffers; only ``out[q : n - q]`` with ``q = p * Wp + p`` (which covers
         every on-grid cell) is written, so the rest of ``out`` must be zero already; ``tmp`` needs no init.
         ``sign = -1`` sums over the reversed moves (the transpose, used by the forward pass).
         """

@@ -77,11 +77,6 @@ def give_back(*tensors: torch.Tensor) -> None:
             put((tuple(t.shape), t.dtype), t)
 
 
-def give_back_when_dead(owner: object, *tensors: torch.Tensor) -> None:
-    """Return ``tensors`` to the pool once ``owner`` is garbage-collected."""
-    weakref.finalize(owner, give_back, *tensors)
-
-
 def put_when_dead(owner: object, key: Hashable, item: object) -> None:
     """:func:`put` ``item`` under ``key`` once ``owner`` is garbage-collected."""
     weakref.finalize(owner, put, key, item)
