@@ -17,16 +17,15 @@
 # on 2 CPU cores and beats constant velocity (summary.json's "cv/" keys) on brier-minFDE_6 on its val scenes.
 out: runs/highway
 model:
-  preset: highway
+  preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead (fim_predictor/data/presets.py)
   hidden_size: 64
   encoder: {context_layers: 2, dropout: 0.0}
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
-  # cv_anchor: proposals are offsets from the target's constant-velocity extrapolation. The paper is anchor-free
-  # (decoder.cv_anchor defaults to false); here it is a small-data, CPU-budget inductive bias: without it the
-  # heads (initialised near 0) spend the whole budget learning the tens of metres a car covers in 3 s and stay far
-  # behind constant velocity. Set it to false for the paper's design on large corpora.
-  decoder: {head: bimamba, mamba_layers: 2, cv_anchor: true}
+  # Proposals are residuals of their own GRTs (decoder.anchor: auto = grt with QIRL). token_stride 3: the refinement
+  # and the Bi-Mamba run over 10 tokens of 3 steps each instead of 30 (most of a CPU step's cost; see
+  # benchmarks/train_speed.py); mamba_state 8 halves the scan's state. Drop these for the paper's full size.
+  decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3}
 data:
   source: highway
   sample: {max_agents: 16, max_lanes: 48}

@@ -126,6 +126,39 @@ def config_to_dict(config: FiMConfig) -> dict[str, Any]:
     return plain(config)
 
 
+# What the model was before each option below existed: a stored config without the key gets this value, so a
+# checkpoint written before the option keeps its architecture and objective (a YAML config without the key gets
+# the dataclass default instead). ``decoder.anchor`` is handled by ``_sub_from_dict`` (from ``cv_anchor``).
+LEGACY_VALUES: dict[str, dict[str, Any]] = {
+    "encoder": {"input_scale": 1.0, "kinematics": False},
+    "qirl": {"demo_rollouts": 0},
+    "decoder": {"anchor": "none", "query_inputs": False},
+    "loss": {"proposal_weight": 0.0, "refined_winner": "proposal", "cls_on": "probabilities", "cls_ce_weight": 0.0},
+}
+
+
+def migrate_config_dict(data: Any) -> Any:
+    """A stored model config dict with the keys it predates set to their :data:`LEGACY_VALUES` (a copy).
+
+    Checkpoints store every init field of their version's config, so a missing key means the checkpoint is older
+    than the option; filling it with the behaviour it was trained with keeps its predictions unchanged.
+    """
+    if not isinstance(data, dict):
+        return data
+    out = dict(data)
+    for name, legacy in LEGACY_VALUES.items():
+        sub = out.get(name)
+        if not isinstance(sub, dict):
+            continue
+        sub = dict(sub)
+        for key, value in legacy.items():
+            if key == "anchor" and "cv_anchor" in sub:
+                continue  # read from cv_anchor below
+            sub.setdefault(key, value)
+        out[name] = sub
+    return out
+
+
 def config_from_dict(data: dict[str, Any]) -> FiMConfig:
     """Rebuild a :class:`FiMConfig` from :func:`config_to_dict` output (or a partial dict: missing = default).
 
@@ -152,11 +185,14 @@ def _sub_from_dict(name: str, value: Any) -> Any:
         return dataclasses.replace(value)
     if not isinstance(value, dict):
         raise ValueError(f"model config {name!r} must be a mapping, got {type(value).__name__}")
+    values = dict(value)
+    if name == "decoder" and "cv_anchor" in values:  # the boolean that ``anchor`` replaced
+        cv = values.pop("cv_anchor")
+        values.setdefault("anchor", "cv" if cv else "none")
     valid = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(value) - valid)
+    unknown = sorted(set(values) - valid)
     if unknown:
         raise ValueError(f"unknown model config key(s) {[f'{name}.{k}' for k in unknown]}; valid: {sorted(valid)}")
-    values = dict(value)
     if name == "grid" and values.get("agent_cell") is not None:
         values["agent_cell"] = tuple(int(v) for v in values["agent_cell"])
     hints = typing.get_type_hints(cls)
@@ -304,7 +340,7 @@ def load_checkpoint(path: str | os.PathLike[str], *, map_location: str | torch.d
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"checkpoint {p} has format {found!r}, expected {FORMAT!r}")
     try:
-        config = config_from_dict(payload["config"])
+        config = config_from_dict(migrate_config_dict(payload["config"]))
         return Checkpoint(
             config=config,
             model_state=dict(payload["model_state"]),

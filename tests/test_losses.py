@@ -108,13 +108,14 @@ def test_focal_loss_matches_torchvision() -> None:
 def test_total_is_the_weighted_sum() -> None:
     torch.manual_seed(0)
     config = tiny_config()
-    config.loss = LossConfig(ogm_weight=0.5, reg_weight=2.0, cls_weight=3.0)
+    config.loss = LossConfig(ogm_weight=0.5, reg_weight=2.0, cls_weight=3.0, proposal_weight=0.25)
     batch = tiny_batch(config, scenes=1, targets=2)
     model = FiMModel(config)
     out = model(batch, generator=torch.Generator().manual_seed(0))
     terms = fim_loss(out, batch, config)
-    expected = terms.irl + 0.5 * terms.ogm + 2.0 * (terms.reg_proposal + terms.reg_refined) + 3.0 * terms.cls
+    reg = terms.reg_proposal + 0.25 * terms.reg_all + terms.reg_refined
+    expected = terms.irl + 0.5 * terms.ogm + 2.0 * reg + 3.0 * terms.cls
     torch.testing.assert_close(terms.total, expected)
     # irl is the per-cell NLL (normalize_irl): the raw NLL / (H_plan + 1)
     torch.testing.assert_close(terms.irl, out.irl_nll.mean() / 9)
-    assert set(terms.as_dict()) == {"total", "irl", "ogm", "reg_proposal", "reg_refined", "cls"}
+    assert set(terms.as_dict()) == {"total", "irl", "ogm", "reg_proposal", "reg_all", "reg_refined", "cls"}

@@ -1,4 +1,10 @@
-"""Per-dataset sample settings (the FiM paper does not publish its grid; these are our documented defaults)."""
+"""Per-dataset sample settings (the FiM paper does not publish its grid; these are our documented defaults).
+
+The grid must cover where agents go within the horizon: a demonstration clipped at the grid's edge teaches the
+reward nothing about where it ends, and a GRT cannot plan beyond it. ``benchmarks/grid_coverage.py`` measures the
+share of ground-truth endpoints outside each grid and of clipped demonstrations (figures in
+``benchmarks/RESULTS.md``). The earlier grids of 2 m cells stay available as ``highway_2m`` and ``av2_2m``.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +12,25 @@ from fim_env.grid import GridSpec
 from fim_env.sample import SampleConfig
 
 PRESETS: dict[str, SampleConfig] = {
-    # Argoverse 2: 10 Hz, 5 s history, 6 s future. A 48 x 32 grid of 2 m sees 71 m ahead, 25 m behind and
-    # +-32 m to the sides, enough for 6 s at urban speeds; 40 moves reach the far edge.
+    # Argoverse 2: 10 Hz, 5 s history, 6 s future. 48 x 32 cells of 3 m with the agent in row 8 see 118 m ahead
+    # (6 s at 20 m/s), 25 m behind and +-48 m to the sides; 44 moves reach the far edge.
     "av2": SampleConfig(
+        history_steps=50,
+        future_steps=60,
+        long_future_steps=60,
+        demo_future_steps=60,
+        max_agents=48,
+        agent_radius=120.0,
+        max_lanes=128,
+        lane_points=10,
+        lane_radius=120.0,
+        grid=GridSpec(height=48, width=32, resolution=3.0, agent_cell=(8, 16)),
+        plan_horizon=44,
+        ogm_steps=6,
+        ogm_stride=10,
+    ),
+    # The AV2 grid before the one above: 48 x 32 cells of 2 m, 71 m ahead.
+    "av2_2m": SampleConfig(
         history_steps=50,
         future_steps=60,
         long_future_steps=60,
@@ -40,8 +62,27 @@ PRESETS: dict[str, SampleConfig] = {
         ogm_steps=6,
         ogm_stride=2,
     ),
-    # highway-env at 10 Hz, 2 s history / 3 s future like Argoverse 1.
+    # highway-env at 10 Hz, 2 s history / 3 s future like Argoverse 1. 32 x 20 cells of 4 m (one cell per lane)
+    # with the agent in row 4: 110 m ahead (a car at 30 m/s covers 90 m in 3 s), 18 m behind, 42 m to the right
+    # and 38 m to the left (roundabout and intersection turns); 28 moves reach the far edge. On the quickstart
+    # scenes 1.3% of 3 s endpoints lie outside it (55% outside highway_2m).
     "highway": SampleConfig(
+        history_steps=20,
+        future_steps=30,
+        long_future_steps=30,
+        demo_future_steps=30,
+        max_agents=32,
+        agent_radius=80.0,
+        max_lanes=64,
+        lane_points=10,
+        lane_radius=80.0,
+        grid=GridSpec(height=32, width=20, resolution=4.0, agent_cell=(4, 10)),
+        plan_horizon=28,
+        ogm_steps=6,
+        ogm_stride=5,
+    ),
+    # The highway grid before the one above: 32 x 32 cells of 2 m (P2T's resolution), 47 m ahead.
+    "highway_2m": SampleConfig(
         history_steps=20,
         future_steps=30,
         long_future_steps=30,

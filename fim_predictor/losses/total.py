@@ -23,11 +23,14 @@ class FiMLoss:
     """Loss terms (each a scalar tensor; a zero tensor where its switch is off).
 
     Attributes:
-        total: ``irl + a * ogm + b * (reg_proposal + reg_refined) + c * cls``.
+        total: ``irl + a * ogm + b * (reg_proposal + w * reg_all + reg_refined) + c * cls``
+            (``w = loss.proposal_weight``).
         irl: MaxEnt IRL NLL (mean over scenes; per cell when ``qirl.normalize_irl``).
         ogm: Focal BCE of the occupancy logits.
-        reg_proposal: WTA Huber of the K proposals.
-        reg_refined: WTA Huber of the refined trajectories (same winner as the proposals, QCNet).
+        reg_proposal: WTA Huber of the K proposals (the cluster means).
+        reg_all: WTA Huber of all L proposals before clustering (every proposal can win).
+        reg_refined: WTA Huber of the refined trajectories (``loss.refined_winner``: their own winner, or the
+            proposals', QCNet).
         cls: Max-margin classification (+ ``loss.cls_ce_weight`` x cross-entropy on the winner).
     """
 
@@ -35,6 +38,7 @@ class FiMLoss:
     irl: torch.Tensor
     ogm: torch.Tensor
     reg_proposal: torch.Tensor
+    reg_all: torch.Tensor
     reg_refined: torch.Tensor
     cls: torch.Tensor
 
@@ -46,10 +50,12 @@ class FiMLoss:
 def fim_loss(output: FiMOutput, batch: Batch, config: FiMConfig) -> FiMLoss:
     """All loss terms of a forward pass.
 
-    Regression: the winner among the K proposals (``loss.winner``: endpoint or average error) supervises both
-    the proposals and, with refinement, the refined trajectories (QCNet). Classification: LaneGCN max-margin
-    on ``probabilities`` (or ``logits``) with the winner and gaps from the detached endpoint errors of the final
-    trajectories, plus ``loss.cls_ce_weight`` times the cross-entropy of the logits on that winner.
+    Regression: the winner among the K proposals (``loss.winner``: endpoint or average error) supervises the
+    proposals; the winner among all L proposals supervises that proposal (``loss.proposal_weight``); with
+    refinement the refined trajectories are supervised through their own winner (or the proposals', QCNet; see
+    ``loss.refined_winner``). Classification: LaneGCN max-margin on ``logits`` (or ``probabilities``) with the
+    winner and gaps from the detached endpoint errors of the final trajectories, plus ``loss.cls_ce_weight`` times
+    the cross-entropy of the logits on that winner.
 
     Args:
         output: The forward pass.
@@ -65,9 +71,15 @@ def fim_loss(output: FiMOutput, batch: Batch, config: FiMConfig) -> FiMLoss:
     zero = output.trajectories.sum() * 0.0
     winner = winner_index(output.proposals, target, mask, lc.winner)  # [B]
     reg_proposal = wta_huber_loss(output.proposals, target, mask, winner, beta=lc.huber_beta)
+    reg_all = zero
+    if lc.proposal_weight > 0:
+        every = winner_index(output.all_proposals, target, mask, lc.winner)  # [B] of L
+        reg_all = wta_huber_loss(output.all_proposals, target, mask, every, beta=lc.huber_beta)
     reg_refined = zero
     if config.decoder.refinement:
-        reg_refined = wta_huber_loss(output.trajectories, target, mask, winner, beta=lc.huber_beta)
+        own = lc.refined_winner == "own"
+        refined = winner_index(output.trajectories, target, mask, lc.winner) if own else winner  # [B]
+        reg_refined = wta_huber_loss(output.trajectories, target, mask, refined, beta=lc.huber_beta)
     scores = output.probabilities if lc.cls_on == "probabilities" else output.logits  # [B, K]
     errors = endpoint_errors(output.trajectories.detach(), target, mask)  # [B, K]
     cls = max_margin_loss(scores, errors, threshold=lc.cls_threshold, min_gap=lc.cls_min_gap, margin=lc.cls_margin)
@@ -87,5 +99,8 @@ def fim_loss(output: FiMOutput, batch: Batch, config: FiMConfig) -> FiMLoss:
             gamma=lc.focal_gamma,
             normalization=lc.focal_normalization,
         )
-    total = irl + lc.ogm_weight * ogm + lc.reg_weight * (reg_proposal + reg_refined) + lc.cls_weight * cls
-    return FiMLoss(total=total, irl=irl, ogm=ogm, reg_proposal=reg_proposal, reg_refined=reg_refined, cls=cls)
+    reg = reg_proposal + lc.proposal_weight * reg_all + reg_refined
+    total = irl + lc.ogm_weight * ogm + lc.reg_weight * reg + lc.cls_weight * cls
+    return FiMLoss(
+        total=total, irl=irl, ogm=ogm, reg_proposal=reg_proposal, reg_all=reg_all, reg_refined=reg_refined, cls=cls
+    )

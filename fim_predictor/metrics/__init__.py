@@ -27,6 +27,7 @@ from .calibration import (
     calibration_samples,
     expected_calibration_error,
 )
+from .diversity import DiversityAccumulator, DiversityResult, DiversitySample, mode_diversity
 from .errors import ModeErrors, mode_errors, rank_modes
 from .nuscenes import (
     NUSCENES_MISS_THRESHOLD,
@@ -46,6 +47,10 @@ from .offroad import (
 from .table import SupportsAsDict, format_table
 
 __all__ = [
+    "DiversityAccumulator",
+    "DiversityResult",
+    "DiversitySample",
+    "mode_diversity",
     "ARGOVERSE_MISS_THRESHOLD",
     "BIN_TOLERANCE",
     "NUSCENES_MISS_THRESHOLD",

@@ -9,6 +9,8 @@ from torch import nn
 from fim_predictor.model.config import EncoderConfig
 
 AGENT_INPUT_CHANNELS = 9  # x, y, cos h, sin h, vx, vy, dx, dy, observed
+KINEMATIC_CHANNELS = 8  # vx, vy, speed, cos h, sin h, dx, dy, |d| at the current step
+DISPLACEMENT_SCALE = 0.1  # a displacement per step reads in the units of a velocity at 10 Hz
 
 
 def _norm(channels: int) -> nn.GroupNorm:
@@ -52,6 +54,11 @@ class AgentEncoder(nn.Module):
     summed into the finer ones; a residual block then reads the current (last) step. An agent-type embedding is
     added.
 
+    Positions and velocities are divided by ``input_scale`` (metres, m/s) and displacements by
+    ``input_scale * DISPLACEMENT_SCALE`` before the CNN. With ``kinematics`` an MLP of the current step's velocity,
+    speed, heading and displacement is added to the token: the CNN's GroupNorm(1) normalises each sequence as a
+    whole, so absolute speed barely survives it.
+
     Args:
         config: Encoder settings.
         hidden: ``C``.
@@ -59,6 +66,12 @@ class AgentEncoder(nn.Module):
 
     def __init__(self, config: EncoderConfig, hidden: int) -> None:
         super().__init__()
+        self.input_scale = config.input_scale
+        self.kinematics = (
+            nn.Sequential(nn.Linear(KINEMATIC_CHANNELS, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden))
+            if config.kinematics
+            else None
+        )
         scales = config.agent_scales
         widths = [max(8, hidden // 2 ** (scales - 1 - s)) for s in range(scales)]
         self.groups = nn.ModuleList()
@@ -89,6 +102,10 @@ class AgentEncoder(nn.Module):
         pos = x[..., :2]  # [B, Na, Th, 2]
         both = m[..., 1:, :] * m[..., :-1, :]  # [B, Na, Th-1, 1]
         disp = torch.cat([torch.zeros_like(pos[..., :1, :]), (pos[..., 1:, :] - pos[..., :-1, :]) * both], dim=2)
+        if self.input_scale != 1.0:
+            scale = x.new_tensor([self.input_scale] * 2 + [1.0] * 2 + [self.input_scale] * 2)  # [6]
+            x = x / scale  # [B, Na, Th, 6]
+            disp = disp / (self.input_scale * DISPLACEMENT_SCALE)  # [B, Na, Th, 2]
         inp = torch.cat([x, disp, m], dim=-1)  # [B, Na, Th, 9]
         y = inp.reshape(b * na, th, AGENT_INPUT_CHANNELS).transpose(1, 2)  # [B*Na, 9, Th]
         levels = []
@@ -99,5 +116,12 @@ class AgentEncoder(nn.Module):
         for s in range(len(levels) - 2, -1, -1):
             out = F.interpolate(out, size=levels[s].shape[-1], mode="linear", align_corners=False)  # [B*Na, C, T_s]
             out = out + self.lateral[s](levels[s])  # [B*Na, C, T_s]
-        out = self.output(out)[:, :, -1]  # [B*Na, C]
-        return out.view(b, na, -1) + self.type_embedding(types.clamp(0, self.type_embedding.num_embeddings - 1))
+        out = self.output(out)[:, :, -1].view(b, na, -1)  # [B, Na, C]
+        if self.kinematics is not None:
+            now = x[:, :, -1]  # [B, Na, 6]
+            vel, step = now[..., 4:6], disp[:, :, -1]  # [B, Na, 2] each
+            speed = torch.linalg.vector_norm(vel, dim=-1, keepdim=True)  # [B, Na, 1]
+            dist = torch.linalg.vector_norm(step, dim=-1, keepdim=True)  # [B, Na, 1]
+            state = torch.cat([vel, speed, now[..., 2:4], step, dist], dim=-1)  # [B, Na, 8]
+            out = out + self.kinematics(state)  # [B, Na, C]
+        return out + self.type_embedding(types.clamp(0, self.type_embedding.num_embeddings - 1))

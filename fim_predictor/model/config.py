@@ -29,6 +29,7 @@ if TYPE_CHECKING:
 GRT_FACTORS: dict[str, float] = {"S": 1.0, "M": 1.5, "L": 2.0}
 Reasoner = Literal["none", "cross_attention", "qirl"]
 Head = Literal["mlp", "mamba", "bimamba"]
+Anchor = Literal["auto", "none", "cv", "grt"]
 
 
 @dataclass
@@ -47,6 +48,11 @@ class EncoderConfig:
         dropout: Dropout of attention and feed-forward blocks.
         num_agent_types: Size of the agent-type embedding (``fim_env.scenes.AgentType``).
         num_lane_types: Size of the lane-type embedding (``fim_env.sample.LANE_TYPES``).
+        input_scale: Metres (and m/s) per unit of the agent encoder's position, displacement and velocity inputs
+            (10.0: a 30 m/s car reads 3.0, not 30). 1.0 feeds raw metres (checkpoints made before the option).
+        kinematics: Add an embedding of each agent's current state (velocity, speed, heading, last displacement)
+            to its token. The CNN's GroupNorm(1) normalises each agent's sequence as a whole, which hides absolute
+            speed (a linear probe on the tokens recovered the target's speed with R^2 0.37 without it).
     """
 
     agent_scales: int = 3
@@ -59,12 +65,16 @@ class EncoderConfig:
     dropout: float = 0.1
     num_agent_types: int = 10
     num_lane_types: int = 4
+    input_scale: float = 10.0
+    kinematics: bool = True
 
     def __post_init__(self) -> None:
         if min(self.agent_scales, self.agent_blocks, self.map_layers, self.num_heads) < 1:
             raise ValueError("agent_scales, agent_blocks, map_layers and num_heads must be >= 1")
         if self.context_layers < 0:
             raise ValueError("context_layers must be >= 0")
+        if not self.input_scale > 0:
+            raise ValueError(f"input_scale must be > 0, got {self.input_scale}")
 
 
 @dataclass
@@ -120,6 +130,9 @@ class QIRLConfig:
             reproducible).
         normalize_irl: Divide the per-scene MaxEnt NLL by ``H_plan + 1`` (a per-cell NLL, comparable across
             horizons and on the scale of the other losses).
+        demo_rollouts: In training, this many of the ``L`` GRTs are replaced by the demonstration path (teacher
+            forcing), so from the first step one proposal reads a GRT that leads where the agent went and the
+            decoder learns to follow its GRT; 0 = every GRT sampled. Never applied in eval mode.
         horizon: Derived, ``= grid.plan_horizon``.
     """
 
@@ -128,6 +141,7 @@ class QIRLConfig:
     reward_layers: int = 3
     eval_seed: int = 0
     normalize_irl: bool = True
+    demo_rollouts: int = 1
     horizon: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
@@ -135,6 +149,10 @@ class QIRLConfig:
             raise ValueError("num_rollouts_train and num_rollouts_eval must be >= 1")
         if self.reward_layers < 1:
             raise ValueError("reward_layers must be >= 1")
+        if not 0 <= self.demo_rollouts <= self.num_rollouts_train:
+            raise ValueError(
+                f"demo_rollouts must be in [0, num_rollouts_train={self.num_rollouts_train}], got {self.demo_rollouts}"
+            )
 
 
 @dataclass
@@ -178,11 +196,19 @@ class DecoderConfig:
         proposal_context_attention: Proposal queries also cross-attend to the context tokens (always on for
             ``reasoner="none"``, where it is their only input).
         kmeans_iterations: Lloyd iterations of the clustering (fixed, deterministic).
-        cv_anchor: Regress the proposals as offsets from the target's constant-velocity extrapolation
-            (:func:`fim_predictor.baselines.constant_velocity`, from the target's last velocity in the batch)
-            instead of from the origin. Off by default (the paper's anchor-free design); an inductive bias for
-            small data and short CPU budgets, where the heads, initialised near 0, otherwise spend most of the
-            training learning the tens of metres a vehicle covers in 3 s.
+        anchor: What each proposal is regressed as an offset from (:mod:`fim_predictor.model.anchors`):
+            ``"grt"`` its own GRT, driven at the target's current speed with one constant acceleration that ends on
+            the GRT's last cell (each proposal follows its own plan, so proposals are as diverse as the GRTs);
+            ``"cv"`` the target's straight constant-velocity extrapolation (one anchor for all proposals); ``"none"``
+            the origin (the paper's anchor-free wording, heads initialised near 0); ``"auto"`` (default) = ``"grt"``
+            with the QIRL reasoner, the only one that has GRTs, else ``"cv"``. A config of a version before this
+            option with ``cv_anchor: true`` reads as ``"cv"``, else ``"none"``.
+        token_stride: Future steps per trajectory query token of the refinement and the mode decoder (``r``): the
+            (Bi-)Mamba and the refinement's cross-attention run over ``Tf / r`` tokens, each embedding and
+            regressing ``r`` consecutive steps. 1 = one token per step (the paper's ``Q_T`` in ``R^{K x Tf x C}``);
+            3 runs the Mamba over 10 instead of 30 tokens at 3 s. ``Tf`` must be a multiple of it.
+        query_inputs: Proposal queries add an embedding of their anchor and of the target's token
+            (:class:`~fim_predictor.model.proposal_decoder.ProposalDecoder`); off in checkpoints made before it.
         output_scale: Metres per unit of the proposal regression head's output (1.0 = raw metres, the heads
             initialised near 0); e.g. 10.0 predicts in units of 10 m, which reaches the tens of metres of a
             3 s highway future in fewer steps.
@@ -199,7 +225,9 @@ class DecoderConfig:
     refine_layers: int = 1
     proposal_context_attention: bool = True
     kmeans_iterations: int = 10
-    cv_anchor: bool = False
+    anchor: Anchor = "auto"
+    query_inputs: bool = True
+    token_stride: int = 1
     output_scale: float = 1.0
     future_steps: int = field(init=False, default=0)
 
@@ -216,6 +244,10 @@ class DecoderConfig:
             raise ValueError(f"output_scale must be > 0, got {self.output_scale}")
         if self.kmeans_iterations < 0 or self.refine_layers < 0:
             raise ValueError("kmeans_iterations and refine_layers must be >= 0")
+        if self.token_stride < 1:
+            raise ValueError(f"token_stride must be >= 1, got {self.token_stride}")
+        if self.anchor not in ("auto", "none", "cv", "grt"):
+            raise ValueError(f"anchor must be 'auto', 'none', 'cv' or 'grt', got {self.anchor!r}")
 
 
 @dataclass
@@ -232,11 +264,17 @@ class LossConfig:
         cls_threshold: Max-margin only where the winner's endpoint error is below this (2.0 m).
         cls_min_gap: ... over modes whose endpoint error exceeds the winner's by more than this (0.2 m).
         cls_margin: Margin on the scores (0.2).
-        cls_on: Scores the margin applies to: ``"probabilities"`` (softmax, SIMPL) or ``"logits"`` (LaneGCN).
-        cls_ce_weight: Weight of an extra cross-entropy (NLL of the softmax) on the winner of the final
-            trajectories (smallest endpoint error), added to ``L_CLS`` (0.0 = off, max-margin only, as in the
-            paper). Unlike the max-margin it has a gradient on every sample, also while no winner is within
-            ``cls_threshold`` (early training, small data), so the probabilities do not stay uniform.
+        cls_on: Scores the margin applies to: ``"logits"`` (LaneGCN, the default) or ``"probabilities"``
+            (softmax, SIMPL; bounded in [0, 1], so a margin of 0.2 is reached with barely separated modes).
+        cls_ce_weight: Weight of a cross-entropy (NLL of the softmax) on the winner of the final trajectories
+            (smallest endpoint error), added to ``L_CLS`` (1.0; 0.0 = max-margin only, as in the paper). Unlike the
+            max-margin it has a gradient on every sample, also while no winner is within ``cls_threshold`` or no
+            other mode is ``cls_min_gap`` worse (collapsed modes), so the probabilities train from the first step.
+        proposal_weight: Weight of a winner-takes-all Huber over all ``L`` proposals before clustering
+            (``reg_all``), so every proposal, not only the K cluster means, learns to turn its GRT into a
+            trajectory (1.0; 0.0 = the K means only, as before this option).
+        refined_winner: Winner of the refined-trajectory regression: ``"own"`` (the refined mode closest to the
+            ground truth, a residual target of its own) or ``"proposal"`` (the proposals' winner, QCNet).
         focal_alpha: Focal loss ``alpha`` (0.25).
         focal_gamma: Focal loss ``gamma`` (2.0).
         focal_normalization: ``"positives"`` (sum / number of occupied cells, RetinaNet) or ``"mean"``
@@ -251,8 +289,10 @@ class LossConfig:
     cls_threshold: float = 2.0
     cls_min_gap: float = 0.2
     cls_margin: float = 0.2
-    cls_on: Literal["probabilities", "logits"] = "probabilities"
-    cls_ce_weight: float = 0.0
+    cls_on: Literal["probabilities", "logits"] = "logits"
+    cls_ce_weight: float = 1.0
+    proposal_weight: float = 1.0
+    refined_winner: Literal["own", "proposal"] = "own"
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     focal_normalization: Literal["positives", "mean"] = "positives"
@@ -264,7 +304,9 @@ class LossConfig:
             raise ValueError(f"cls_on must be 'probabilities' or 'logits', got {self.cls_on!r}")
         if self.focal_normalization not in ("positives", "mean"):
             raise ValueError(f"focal_normalization must be 'positives' or 'mean', got {self.focal_normalization!r}")
-        if min(self.ogm_weight, self.reg_weight, self.cls_weight, self.cls_ce_weight) < 0:
+        if self.refined_winner not in ("own", "proposal"):
+            raise ValueError(f"refined_winner must be 'own' or 'proposal', got {self.refined_winner!r}")
+        if min(self.ogm_weight, self.reg_weight, self.cls_weight, self.cls_ce_weight, self.proposal_weight) < 0:
             raise ValueError("loss weights must be >= 0")
 
 
@@ -327,6 +369,20 @@ class FiMConfig:
         self.decoder.future_steps = self.future_steps
         if self.decoder.num_proposal_queries is None:
             self.decoder.num_proposal_queries = self.qirl.num_rollouts_train
+        if self.future_steps % self.decoder.token_stride:
+            raise ValueError(
+                f"future_steps ({self.future_steps}) must be a multiple of decoder.token_stride "
+                f"({self.decoder.token_stride})"
+            )
+        if self.decoder.anchor == "grt" and self.reasoner != "qirl":
+            raise ValueError(f"decoder.anchor='grt' needs reasoner='qirl' (the GRTs), got reasoner={self.reasoner!r}")
+
+    @property
+    def proposal_anchor(self) -> str:
+        """The resolved ``decoder.anchor``: ``"grt"``, ``"cv"`` or ``"none"`` (``"auto"`` decided by the reasoner)."""
+        if self.decoder.anchor == "auto":
+            return "grt" if self.reasoner == "qirl" else "cv"
+        return self.decoder.anchor
 
     @property
     def uses_grid(self) -> bool:

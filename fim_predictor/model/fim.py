@@ -16,6 +16,7 @@ from torch.profiler import record_function
 
 from fim_predictor.losses.total import FiMLoss, fim_loss
 from fim_predictor.model.agent_encoder import AgentEncoder
+from fim_predictor.model.anchors import cv_anchor, grt_anchor, step_speed
 from fim_predictor.model.clustering import kmeans
 from fim_predictor.model.config import FiMConfig
 from fim_predictor.model.context_encoder import Context, ContextEncoder, agent_poses, lane_poses
@@ -52,14 +53,6 @@ def check_batch(batch: Batch, config: FiMConfig) -> None:
     if not bool(batch.agent_mask[:, 0, -1].all()):
         raise ValueError("batch.agent_mask: agent 0 (the target) must be observed at the current (last) step")
     config.validate_batch(batch)
-
-
-def cv_anchor(batch: Batch) -> torch.Tensor:
-    """``[B, Tf, 2]`` constant-velocity extrapolation of each target (``decoder.cv_anchor``; no gradient)."""
-    from fim_predictor.baselines import constant_velocity
-
-    with torch.no_grad():
-        return constant_velocity(batch, num_modes=1)[0][:, 0]  # [B, Tf, 2]
 
 
 class FiMModel(nn.Module):
@@ -102,6 +95,8 @@ class FiMModel(nn.Module):
             reasoning_steps=steps,
             num_queries=dec.num_proposal_queries or 1,
             has_positions=config.reasoner == "qirl",
+            query_inputs=dec.query_inputs,
+            has_anchor=config.proposal_anchor != "none",
         )
         self.occupancy_head = OccupancyHead(config.ogm, c) if config.use_ogm else None
         self.trajectory_queries = TrajectoryQueries(dec, enc, c) if dec.refinement else None
@@ -124,6 +119,16 @@ class FiMModel(nn.Module):
             lane_valid,
             lane_poses(batch.lane_features),
         )
+
+    def anchors(self, batch: Batch, reasoning: Reasoning | None) -> torch.Tensor | None:
+        """``[B, L, Tf, 2]`` (``"grt"``) or ``[B, 1, Tf, 2]`` (``"cv"``) proposal anchors, None for ``"none"``."""
+        kind = self.config.proposal_anchor
+        if kind == "cv":
+            return cv_anchor(batch)[:, None]  # [B, 1, Tf, 2]
+        if kind == "grt":
+            assert reasoning is not None and reasoning.positions is not None
+            return grt_anchor(reasoning.positions, step_speed(batch), future_steps=self.config.future_steps)
+        return None
 
     def _generator(self, generator: torch.Generator | None, device: torch.device) -> torch.Generator | None:
         if generator is not None or self.training:
@@ -169,11 +174,12 @@ class FiMModel(nn.Module):
             with record_function("fim/cross_attention_reasoner"):
                 reasoning = self.cross_attention(grid_tokens)
         with record_function("fim/proposal_decoder"):
-            proposals = self.proposal_decoder(context, reasoning)  # trajectories [B, L, Tf, 2], features [B, L, C]
+            anchor = self.anchors(batch, reasoning)  # [B, L or 1, Tf, 2] or None
+            proposals = self.proposal_decoder(context, reasoning, anchor=anchor)  # [B, L, Tf, 2], features [B, L, C]
         with record_function("fim/clustering"):
             all_props = proposals.trajectories  # [B, L, Tf, 2]
-            if cfg.decoder.cv_anchor:  # offsets from the target's constant-velocity extrapolation
-                all_props = all_props + cv_anchor(batch).to(all_props.dtype)[:, None]  # [B, L, Tf, 2]
+            if anchor is not None:  # the proposals are offsets from their anchors (decoder.anchor)
+                all_props = all_props + anchor.to(all_props.dtype)  # [B, L, Tf, 2]
             b, n, tf, _ = all_props.shape
             clusters = kmeans(
                 all_props.reshape(b, n, tf * 2), cfg.decoder.num_modes, iterations=cfg.decoder.kmeans_iterations

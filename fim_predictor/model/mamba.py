@@ -117,6 +117,31 @@ class RMSNorm(nn.Module):
         return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight  # (..., D)
 
 
+def causal_depthwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """Mamba's causal depthwise convolution as ``K`` shifted multiply-adds in the (B, L, ED) layout.
+
+    The same values as ``conv1d(x.transpose(1, 2))[:, :, :L].transpose(1, 2)`` with the ``nn.Conv1d`` of
+    :meth:`MambaMixer._make_branch` (``groups=ED``, ``padding=K-1``; its ``weight`` and ``bias`` are used as they
+    are), without the two transposes. On the CPU, oneDNN's depthwise ``convolution_backward`` on these short
+    sequences cost about 10 ms a call (96 x 128 x 32), the shifted products a fraction of it.
+
+    Args:
+        x: (B, L, ED).
+        weight: (ED, 1, K).
+        bias: (ED,) or None.
+
+    Returns:
+        (B, L, ED); ``y_t = bias + sum_k weight[:, 0, k] * x_{t - K + 1 + k}`` (zeros before the start).
+    """
+    length, k = x.shape[1], weight.shape[-1]
+    xp = F.pad(x, (0, 0, k - 1, 0))  # xp: (B, L+K-1, ED), zeros before the start
+    w = weight[:, 0, :].t()  # w: (K, ED)
+    y = xp[:, k - 1 : k - 1 + length] * w[k - 1]  # y: (B, L, ED)
+    for i in range(k - 1):
+        y = y + xp[:, i : i + length] * w[i]  # y: (B, L, ED)
+    return y if bias is None else y + bias
+
+
 class MambaMixer(nn.Module):
     """The Mamba mixer (mambapy's ``MambaBlock``): (B, L, D) -> (B, L, D), without norm or residual.
 
@@ -186,8 +211,7 @@ class MambaMixer(nn.Module):
             y: (B, L, ED).
         """
         cfg = self.config
-        L = x.shape[1]
-        x = conv1d(x.transpose(1, 2))[:, :, :L].transpose(1, 2)  # x: (B, L, ED), causal
+        x = causal_depthwise_conv(x, conv1d.weight, conv1d.bias)  # x: (B, L, ED), = conv1d(...)[..., :L]
         x = F.silu(x)  # x: (B, L, ED)
         delta_bc = x_proj(x)  # delta_bc: (B, L, dt_rank + 2N)
         sizes = [int(cfg.dt_rank), cfg.d_state, cfg.d_state]

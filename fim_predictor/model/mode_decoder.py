@@ -89,14 +89,15 @@ class ModeDecoder(nn.Module):
             if decoder.mode_self_attention
             else None
         )
-        self.offset_head = mlp(hidden, hidden, 2)
+        self.stride = decoder.token_stride
+        self.offset_head = mlp(hidden, hidden, 2 * self.stride)
         self.score_head = ScoreHead(hidden)
 
     def forward(self, queries: torch.Tensor, size_fraction: torch.Tensor) -> ModeOutput:
         """Decode modes.
 
         Args:
-            queries: ``[B, K, Tf, C]`` trajectory queries.
+            queries: ``[B, K, Tf / r, C]`` trajectory queries, one per ``r = decoder.token_stride`` steps.
             size_fraction: ``[B, K]`` cluster sizes / L.
 
         Returns:
@@ -120,5 +121,6 @@ class ModeDecoder(nn.Module):
         mode = mode.view(b, k, c)  # [B, K, C]
         if self.mode_attention is not None:
             mode = self.mode_attention(mode)  # [B, K, C]
-        offsets = self.offset_head(steps.view(b, k, tf, c) + mode[:, :, None])  # [B, K, Tf, 2]
+        offsets = self.offset_head(steps.view(b, k, tf, c) + mode[:, :, None])  # [B, K, Tf/r, 2r]
+        offsets = offsets.reshape(b, k, tf * self.stride, 2)  # [B, K, Tf, 2] each token regresses its r steps
         return ModeOutput(offsets=offsets, logits=self.score_head(mode, size_fraction))  # [B, K]

@@ -18,6 +18,8 @@ from fim_predictor.model.context_encoder import Context
 from fim_predictor.model.qirl_head import Reasoning
 
 POSITION_SCALE = 10.0  # metres; GRT positions are divided by this before their MLP
+ANCHOR_SCALE = 20.0  # metres; anchor points are divided by this before their MLP
+ANCHOR_POINTS = 6  # anchor points (evenly spaced steps, the last one included) a query embeds
 CHUNK_FLOATS = 2**21  # deduplicated path on the CPU: gathered keys/values per chunk of scenes (8 MB of float32)
 BITMAP_RATIO = 16  # distinct keys by a presence bitmap when the key range is at most this many times the keys
 
@@ -77,6 +79,10 @@ class ProposalDecoder(nn.Module):
     cross-attends to the context (``proposal_context_attention``; always for ``none``), then to its own GRT's
     fused tokens; an MLP regresses ``[Tf, 2]`` (times ``decoder.output_scale`` metres).
 
+    Query inputs (``decoder.query_inputs``): each query also adds ``MLP(its anchor at ANCHOR_POINTS steps / 20 m)``
+    and ``MLP(target token)``, so a proposal knows the trajectory it is a residual of (its own GRT's, with
+    ``decoder.anchor="grt"``) and the target's state (speed) without having to find them by attention.
+
     Args:
         decoder: Decoder settings.
         encoder: Encoder settings (heads, dropout).
@@ -84,6 +90,8 @@ class ProposalDecoder(nn.Module):
         reasoning_steps: ``S``, tokens per reasoning sequence (``H_plan + 1`` for QIRL, 1 for C.A., 0 for none).
         num_queries: ``L`` learnable queries when ``reasoning_steps == 0``.
         has_positions: Whether the reasoning comes with positions (QIRL's GRTs).
+        query_inputs: Add the target-token (and, with ``has_anchor``, the anchor) embeddings to the queries.
+        has_anchor: Whether the caller passes anchors (``decoder.anchor`` is not ``"none"``).
     """
 
     def __init__(
@@ -95,6 +103,8 @@ class ProposalDecoder(nn.Module):
         reasoning_steps: int,
         num_queries: int,
         has_positions: bool = False,
+        query_inputs: bool = False,
+        has_anchor: bool = False,
     ) -> None:
         super().__init__()
         self.future_steps = decoder.future_steps
@@ -116,6 +126,20 @@ class ProposalDecoder(nn.Module):
         if self.use_context:
             self.context_attention = TransformerLayer(hidden, encoder.num_heads, encoder.dropout)
         self.head = mlp(hidden, 2 * hidden, 2 * decoder.future_steps)
+        self.anchor_mlp = mlp(2 * ANCHOR_POINTS, hidden, hidden) if query_inputs and has_anchor else None
+        self.target_mlp = mlp(hidden, hidden, hidden) if query_inputs else None
+        steps = torch.linspace(0, decoder.future_steps - 1, ANCHOR_POINTS).round().long()  # [P]
+        self.register_buffer("anchor_steps", steps, persistent=False)
+
+    def query_terms(self, context: Context, anchor: torch.Tensor | None) -> torch.Tensor | None:
+        """``[B, L or 1, C]`` what ``query_inputs`` adds to the queries, or None."""
+        if self.target_mlp is None:
+            return None
+        extra = self.target_mlp(context.tokens[:, :1])  # [B, 1, C] agent 0 is the target
+        if anchor is not None and self.anchor_mlp is not None:
+            points = anchor.index_select(2, self.anchor_steps) / ANCHOR_SCALE  # [B, L, P, 2]
+            extra = extra + self.anchor_mlp(points.flatten(2).to(extra.dtype))  # [B, L, C]
+        return extra
 
     def embed(self, reasoning: Reasoning) -> torch.Tensor:
         """``[B, L, S, C]`` fused GRT embeddings ``fuse(MLP(token) + MLP(position)) + step embedding``."""
@@ -174,7 +198,9 @@ class ProposalDecoder(nn.Module):
         both = torch.stack([cell, distinct - cell * s + v], dim=1)  # [U, 2]
         return F.embedding_bag(both, torch.cat([per_cell, step]), mode="sum"), inverse  # [U, C], [B*L*S]
 
-    def decode_deduplicated(self, context: Context, reasoning: Reasoning) -> torch.Tensor:
+    def decode_deduplicated(
+        self, context: Context, reasoning: Reasoning, extra: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """``[B, L, C]`` the read proposal queries by the deduplicated path (see the class docstring)."""
         index = reasoning.index  # [B, L, S]
         grid_tokens = reasoning.grid_tokens  # [B, H*W, C]
@@ -187,6 +213,8 @@ class ProposalDecoder(nn.Module):
             hi = min(b, lo + chunk)
             table, inverse = self.grt_table(grid_tokens[lo:hi], position, index[lo:hi])  # [U, C], [b*L*S]
             query = table.index_select(0, inverse).view(hi - lo, n, s, c).amax(dim=2) + self.base_query  # [b, L, C]
+            if extra is not None:
+                query = query + extra[lo:hi]  # [b, L, C]
             if self.use_context:
                 query = self.context_attention(
                     query,
@@ -209,20 +237,24 @@ class ProposalDecoder(nn.Module):
             return tensor.shape[0]
         return max(1, CHUNK_FLOATS // max(1, tokens_per_scene * 2 * tensor.shape[-1]))
 
-    def forward(self, context: Context, reasoning: Reasoning | None) -> Proposals:
-        """Regress proposals.
+    def forward(
+        self, context: Context, reasoning: Reasoning | None, *, anchor: torch.Tensor | None = None
+    ) -> Proposals:
+        """Regress proposals (offsets from ``anchor`` when the caller adds one).
 
         Args:
             context: Encoded scene.
             reasoning: Reasoning tokens ``[B, L, S, C]`` (+ positions), or None (``reasoner="none"``).
+            anchor: ``[B, L or 1, Tf, 2]`` the anchors the proposals are residuals of, read by the query inputs.
 
         Returns:
             :class:`Proposals` with ``L`` trajectories.
         """
         b = context.tokens.shape[0]
+        extra = self.query_terms(context, anchor)  # [B, L or 1, C] or None
         grid = reasoning is not None and reasoning.grid_tokens is not None and reasoning.index is not None
         if self.has_reasoning and self.dedup_read and grid and self.position_mlp is not None:
-            query = self.decode_deduplicated(context, reasoning)  # [B, L, C]
+            query = self.decode_deduplicated(context, reasoning, extra)  # [B, L, C]
             n, c = query.shape[1], query.shape[2]
         else:  # the plain path
             fused = None
@@ -231,6 +263,8 @@ class ProposalDecoder(nn.Module):
                 query = fused.amax(dim=2) + self.base_query  # [B, L, C]
             else:
                 query = self.queries[None].expand(b, -1, -1)  # [B, L, C]
+            if extra is not None:
+                query = query + extra  # [B, L, C]
             n, c = query.shape[1], query.shape[2]
             if self.use_context:
                 query = self.context_attention(

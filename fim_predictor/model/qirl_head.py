@@ -210,6 +210,10 @@ class QIRLHead(nn.Module):
             with torch.no_grad():
                 paths = sample_rollouts(solved, num_samples=num_rollouts, generator=generator)
             cells = paths.cells  # [B, L, T+1, 2]
+            forced = self.config.demo_rollouts if self.training and demo_path is not None else 0
+            if forced > 0:  # teacher forcing: the first GRTs are the demonstration (qirl.demo_rollouts)
+                demo = demo_path.to(cells.dtype)[:, None].expand(-1, forced, -1, -1)  # [B, n, T+1, 2]
+                cells = torch.cat([demo, cells[:, forced:]], dim=1)  # [B, L, T+1, 2]
             positions = self.spec.cells_to_metres(cells).to(grid_tokens.dtype)  # [B, L, T+1, 2]
             index = cells[..., 0] * self.grid.width + cells[..., 1]  # [B, L, T+1]
         return Reasoning(

@@ -15,8 +15,9 @@ TRAJECTORY_SCALE = 10.0  # metres; proposal positions are divided by this before
 class TrajectoryQueries(nn.Module):
     """Trajectory queries from the proposals, refined by cross-attention to the context.
 
-    Trajectory queries ``Q_T [B, K, Tf, C]`` = ``MLP(proposal position / 10 m) + step embedding + mode
-    feature``, then ``refine_layers`` pre-norm cross-attention layers over the context (all ``K * Tf`` queries
+    Trajectory queries ``Q_T [B, K, Tf / r, C]`` = ``MLP(proposal positions / 10 m) + step embedding + mode
+    feature``, one token per ``r = decoder.token_stride`` consecutive steps (their ``r`` positions concatenated),
+    then ``refine_layers`` pre-norm cross-attention layers over the context (all ``K * Tf`` queries
     of a scene at once, keys carrying the context pose embedding).
 
     Proposals are detached first (QCNet), so the refinement losses do not move the proposals through their
@@ -30,8 +31,10 @@ class TrajectoryQueries(nn.Module):
 
     def __init__(self, decoder: DecoderConfig, encoder: EncoderConfig, hidden: int) -> None:
         super().__init__()
-        self.position_mlp = mlp(2, hidden, hidden)
-        self.step_embedding = nn.Parameter(torch.randn(decoder.future_steps, hidden) * 0.02)  # [Tf, C]
+        self.stride = decoder.token_stride
+        self.position_mlp = mlp(2 * self.stride, hidden, hidden)
+        tokens = decoder.future_steps // self.stride
+        self.step_embedding = nn.Parameter(torch.randn(tokens, hidden) * 0.02)  # [Tf / r, C]
         self.mode_mlp = mlp(hidden, hidden, hidden)
         self.layers = nn.ModuleList(
             TransformerLayer(hidden, encoder.num_heads, encoder.dropout) for _ in range(decoder.refine_layers)
@@ -46,12 +49,14 @@ class TrajectoryQueries(nn.Module):
             context: Encoded scene.
 
         Returns:
-            ``[B, K, Tf, C]``.
+            ``[B, K, Tf / r, C]``.
         """
         b, k, tf, _ = proposals.shape
-        q = self.position_mlp(proposals.detach() / TRAJECTORY_SCALE) + self.step_embedding  # [B, K, Tf, C]
-        q = q + self.mode_mlp(mode_features)[:, :, None]  # [B, K, Tf, C]
-        x = q.reshape(b, k * tf, -1)  # [B, K*Tf, C]
+        n = tf // self.stride
+        steps = proposals.detach().reshape(b, k, n, 2 * self.stride) / TRAJECTORY_SCALE  # [B, K, n, 2r]
+        q = self.position_mlp(steps) + self.step_embedding  # [B, K, n, C]
+        q = q + self.mode_mlp(mode_features)[:, :, None]  # [B, K, n, C]
+        x = q.reshape(b, k * n, -1)  # [B, K*n, C]
         for layer in self.layers:
-            x = layer(x, context.tokens, key_valid=context.valid, memory_pos=context.pos_embedding)  # [B, K*Tf, C]
-        return x.view(b, k, tf, -1)  # [B, K, Tf, C]
+            x = layer(x, context.tokens, key_valid=context.valid, memory_pos=context.pos_embedding)  # [B, K*n, C]
+        return x.view(b, k, n, -1)  # [B, K, n, C]

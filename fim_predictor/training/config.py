@@ -260,6 +260,12 @@ def model_config(config: dict[str, Any]) -> FiMConfig:
     """
     section = dict(config["model"])
     name = section.pop("preset", "highway")
+    decoder = section.get("decoder")
+    if isinstance(decoder, dict) and "cv_anchor" in decoder:  # the boolean that decoder.anchor replaced
+        decoder = dict(decoder)
+        cv = decoder.pop("cv_anchor")
+        decoder.setdefault("anchor", "cv" if cv else "none")
+        section["decoder"] = decoder
     try:
         base = config_to_dict(preset_config(name))
         grid = section.get("grid") or {}

@@ -24,9 +24,12 @@ TRAIN_COLUMNS = [
     "irl",
     "ogm",
     "reg_proposal",
+    "reg_all",
     "reg_refined",
     "cls",
     "grad_norm",
+    "spread",
+    "far_share",
     "samples_per_s",
     "skipped",
 ]

@@ -38,7 +38,7 @@ from torch import nn
 from tqdm import tqdm
 
 from fim_predictor.checkpoint import Checkpoint, CheckpointError, config_diff, load_checkpoint, save_checkpoint
-from fim_predictor.metrics import ArgoverseAccumulator
+from fim_predictor.metrics import ArgoverseAccumulator, mode_diversity
 from fim_predictor.model.fim import FiMModel
 from fim_predictor.training import distributed as dist_utils
 from fim_predictor.training.config import ConfigError, dump, model_config
@@ -50,7 +50,7 @@ from fim_predictor.training.state import InitReport, capture_rng, init_from_chec
 
 __all__ = ["LOSS_TERMS", "NonFiniteLossError", "TrainResult", "parameter_hash", "resolve_resume", "train"]
 
-LOSS_TERMS = ("total", "irl", "ogm", "reg_proposal", "reg_refined", "cls")
+LOSS_TERMS = ("total", "irl", "ogm", "reg_proposal", "reg_all", "reg_refined", "cls")
 _RESUME_SAFE_KEYS = {"out", "log", "train.epochs", "train.max_steps", "train.eval_every", "train.checkpoint_every"}
 
 
@@ -131,7 +131,8 @@ def _optimizer(model: nn.Module, optim: dict[str, Any]) -> torch.optim.AdamW:
     decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
     plain = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
     groups = [{"params": decay, "weight_decay": optim["weight_decay"]}, {"params": plain, "weight_decay": 0.0}]
-    return torch.optim.AdamW(groups, lr=optim["lr"], betas=tuple(optim["betas"]))
+    # foreach: one multi-tensor update instead of a Python loop over ~200 small tensors (CPU default: the loop)
+    return torch.optim.AdamW(groups, lr=optim["lr"], betas=tuple(optim["betas"]), foreach=True)
 
 
 class _Run:
@@ -308,7 +309,12 @@ class _Run:
         if not math.isfinite(float(norm)):
             return self._non_finite(f"gradient norm is {float(norm)}", values)
         self.optimizer.step()
-        return {**values, "grad_norm": float(norm)}
+        # mode diversity of this rank's batch (top max(metrics_k) modes), to see a collapse while it happens
+        div = mode_diversity(
+            out.trajectories.detach(), out.probabilities.detach(), batch.future, batch.future_mask, k=max(self.ks)
+        )
+        return {**values, "grad_norm": float(norm), "spread": float(div.spread.mean()),
+                "far_share": float(div.far_share.mean())}  # fmt: skip
 
     def _non_finite(self, what: str, values: dict[str, Any]) -> dict[str, Any]:
         t = self.config["train"]
@@ -356,7 +362,8 @@ class _Run:
                     self.logger.train_step({**full, "skipped": self.skipped})
                 bar.update()
                 bar.set_postfix(
-                    {k: f"{row[k]:.3f}" for k in ("total", "irl", "reg_refined", "cls")} | {"samples/s": f"{rate:.1f}"}
+                    {k: f"{row[k]:.3f}" for k in ("total", "irl", "reg_refined", "cls", "spread") if k in row}
+                    | {"samples/s": f"{rate:.1f}"}
                 )
                 end_of_epoch = self.batch_in_epoch >= self.sampler.num_batches
                 done = self.step >= self.total_steps

@@ -1,0 +1,97 @@
+"""Proposal anchors: what each proposal is regressed as an offset from (``decoder.anchor``).
+
+``"grt"`` (:func:`grt_anchor`): a GRT is a *spatial* plan (a cell path from the agent's cell, padded with stays
+where the demonstration ended), not a timed trajectory. Its anchor drives along the (lightly smoothed) path of
+cell centres with the target's current speed ``v`` (metres per step) and one constant acceleration ``a``
+chosen so that the distance travelled at the last step equals the path's length ``P``::
+
+    s(t) = v t + a t^2 / 2,  a = 2 (P - v Tf) / Tf^2,  t = 1 .. Tf  (steps)
+
+clipped to ``[0, P]`` and made non-decreasing (a path much shorter than ``v Tf / 2`` would otherwise overshoot
+and come back). The point at arc length ``s(t)`` is interpolated linearly between path points. So a proposal
+starts at the agent's speed, follows its own GRT (lanes, turns, lane changes as the reward map plans them) and
+ends on the GRT's last cell; the decoder regresses the residual. Proposals are then exactly as diverse as their
+GRTs, which the MaxEnt policy keeps diverse.
+
+``"cv"`` (:func:`cv_anchor`): the target's straight constant-velocity extrapolation, one anchor for all proposals.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+
+if TYPE_CHECKING:
+    from fim_predictor.data.dataset import Batch
+
+
+def cv_anchor(batch: Batch) -> torch.Tensor:
+    """``[B, Tf, 2]`` constant-velocity extrapolation of each target (no gradient)."""
+    from fim_predictor.baselines import constant_velocity
+
+    with torch.no_grad():
+        return constant_velocity(batch, num_modes=1)[0][:, 0]  # [B, Tf, 2]
+
+
+def step_speed(batch: Batch) -> torch.Tensor:
+    """``[B]`` the target's current speed in metres per step (that of :func:`cv_anchor`; no gradient)."""
+    first = cv_anchor(batch)[:, 0]  # [B, 2] one step ahead of the origin
+    start = batch.agent_features[:, 0, -1, :2].to(first.dtype)  # [B, 2]
+    return torch.linalg.vector_norm(first - start, dim=-1)  # [B]
+
+
+def smooth_path(points: torch.Tensor) -> torch.Tensor:
+    """``[..., S, 2]`` path with a (1, 2, 1) / 4 moving average, its first and last points kept.
+
+    Takes the corners off an 8-connected staircase of cell centres without moving where it starts or ends.
+    """
+    if points.shape[-2] < 3:
+        return points
+    inner = (points[..., :-2, :] + 2.0 * points[..., 1:-1, :] + points[..., 2:, :]) * 0.25  # [..., S-2, 2]
+    return torch.cat([points[..., :1, :], inner, points[..., -1:, :]], dim=-2)  # [..., S, 2]
+
+
+def along_path(points: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
+    """Points at arc lengths ``distance`` along polylines.
+
+    Args:
+        points: ``[..., S, 2]`` polylines (repeated points allowed).
+        distance: ``[..., T]`` arc lengths in ``[0, path length]``.
+
+    Returns:
+        ``[..., T, 2]``; a zero-length path returns its first point.
+    """
+    seg = torch.linalg.vector_norm(points[..., 1:, :] - points[..., :-1, :], dim=-1)  # [..., S-1]
+    arc = torch.cat([torch.zeros_like(seg[..., :1]), torch.cumsum(seg, dim=-1)], dim=-1)  # [..., S]
+    s = points.shape[-2]
+    hi = torch.searchsorted(arc.contiguous(), distance.contiguous()).clamp(1, max(1, s - 1))  # [..., T]
+    lo = hi - 1  # [..., T]
+    a0, a1 = arc.gather(-1, lo), arc.gather(-1, hi)  # [..., T]
+    frac = ((distance - a0) / (a1 - a0).clamp(min=1e-6)).clamp(0.0, 1.0)[..., None]  # [..., T, 1]
+    idx = lambda i: i[..., None].expand(*i.shape, 2)  # noqa: E731
+    p0, p1 = points.gather(-2, idx(lo)), points.gather(-2, idx(hi))  # [..., T, 2]
+    return p0 + frac * (p1 - p0)  # [..., T, 2]
+
+
+def grt_anchor(positions: torch.Tensor, speed: torch.Tensor, *, future_steps: int) -> torch.Tensor:
+    """``[B, L, Tf, 2]`` each GRT driven from the current speed to its last cell (see the module docstring).
+
+    Args:
+        positions: ``[B, L, S, 2]`` GRT cell centres in metres (target frame, the first at the origin).
+        speed: ``[B]`` the target's current speed, metres per step.
+        future_steps: ``Tf``.
+
+    Returns:
+        ``[B, L, Tf, 2]`` metres, no gradient.
+    """
+    with torch.no_grad():
+        path = smooth_path(positions.to(torch.float32))  # [B, L, S, 2]
+        seg = torch.linalg.vector_norm(path[..., 1:, :] - path[..., :-1, :], dim=-1)  # [B, L, S-1]
+        length = seg.sum(-1, keepdim=True)  # [B, L, 1]
+        t = torch.arange(1, future_steps + 1, dtype=path.dtype, device=path.device)  # [Tf]
+        v = speed.to(path.dtype)[:, None, None]  # [B, 1, 1]
+        accel = 2.0 * (length - v * future_steps) / future_steps**2  # [B, L, 1]
+        s = (v * t + 0.5 * accel * t * t).clamp(min=0.0)  # [B, L, Tf]
+        s = torch.minimum(torch.cummax(s, dim=-1).values, length)  # [B, L, Tf]
+        return along_path(path, s).to(positions.dtype)  # [B, L, Tf, 2]
