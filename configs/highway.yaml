@@ -1,4 +1,4 @@
-# FiM on highway-env scenes (10 Hz, 2 s history / 3 s future, 32 x 32 grid of 2 m, K = 6).
+# FiM on highway-env scenes (10 Hz, 2 s history / 3 s future, 32 x 20 grid of 4 m, K = 6).
 #
 # Data: generated on the fly from highway-env with data.highway.seed; built once (resumable) into
 # <out>/data/{train,val} with the dataset builder and reused by later runs and by --resume. Validation scenes
@@ -13,8 +13,9 @@
 # DDP:     torchrun --nproc_per_node 2 -m fim_predictor.train --config configs/highway.yaml --out runs/highway
 # A small model for 2 CPU cores (hidden 64, fewer rollouts, Bi-Mamba x2); drop the model overrides for the paper's
 # full size (hidden 128, Bi-Mamba x4).
-# Quickstart budget: as written (300 / 100 scenes, 20 epochs) it generates, trains and validates in about 5 minutes
-# on 2 CPU cores and beats constant velocity (summary.json's "cv/" keys) on brier-minFDE_6 on its val scenes.
+# Quickstart budget: as written (300 / 100 scenes, 20 epochs) it generates, trains and validates in about 10 minutes
+# on 2 CPU cores; its figures are in README.md and benchmarks/RESULTS.md (summary.json's "cv/" keys: constant
+# velocity on the same val scenes).
 out: runs/highway
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead (fim_predictor/data/presets.py)
@@ -22,9 +23,9 @@ model:
   encoder: {context_layers: 2, dropout: 0.0}
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
-  # Proposals are residuals of their own GRTs (decoder.anchor: auto = grt with QIRL). token_stride 3: the refinement
-  # and the Bi-Mamba run over 10 tokens of 3 steps each instead of 30 (most of a CPU step's cost; see
-  # benchmarks/train_speed.py); mamba_state 8 halves the scan's state. Drop these for the paper's full size.
+  # token_stride 3: the refinement and the Bi-Mamba run over 10 tokens of 3 steps each instead of 30 (most of a CPU
+  # step's cost; benchmarks/train_speed.py); mamba_state 8 halves the scan's state. Proposals are residuals of the
+  # constant-velocity extrapolation (decoder.anchor: cv, the default). Drop these for the paper's full size.
   decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3}
 data:
   source: highway

@@ -6,16 +6,16 @@
 # Its metrics are in benchmarks/RESULTS.md. Everything else as in configs/highway.yaml:
 out: runs/pretrained
 model:
+  # The model as it was when the shipped file was trained (before issue 13's fix; the checkpoint loads with these
+  # values, see fim_predictor.checkpoint.LEGACY_VALUES). configs/highway.yaml holds the current quickstart model.
   preset: highway
+  grid: {height: 32, width: 32, resolution: 2.0, plan_horizon: 30}   # the highway_2m grid
   hidden_size: 64
-  encoder: {context_layers: 2, dropout: 0.0}
+  encoder: {context_layers: 2, dropout: 0.0, input_scale: 1.0, kinematics: false}
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
-  # cv_anchor: proposals are offsets from the target's constant-velocity extrapolation. The paper is anchor-free
-  # (decoder.cv_anchor defaults to false); here it is a small-data, CPU-budget inductive bias: without it the
-  # heads (initialised near 0) spend the whole budget learning the tens of metres a car covers in 3 s and stay far
-  # behind constant velocity. Set it to false for the paper's design on large corpora.
-  decoder: {head: bimamba, mamba_layers: 2, cv_anchor: true}
+  decoder: {head: bimamba, mamba_layers: 2, anchor: cv, query_inputs: false}
+  loss: {cls_on: probabilities, cls_ce_weight: 0.0, proposal_weight: 0.0, refined_winner: proposal}
 data:
   source: highway
   sample: {max_agents: 16, max_lanes: 48}

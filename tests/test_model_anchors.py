@@ -15,9 +15,13 @@ from fim_predictor.model.config import LossConfig, QIRLConfig
 from fim_predictor.model.fim import FiMModel
 
 VARIANTS = {
-    "grt-anchor": dict(),
-    "grt-anchor-stride": dict(decoder=tiny_decoder(token_stride=2)),
-    "grt-anchor-bimamba-stride": dict(decoder=tiny_decoder(head="bimamba", mamba_layers=1, token_stride=4)),
+    "grt-anchor": dict(decoder=tiny_decoder(anchor="grt")),
+    "grt-anchor-teacher-forcing": dict(
+        decoder=tiny_decoder(anchor="grt"),
+        qirl=QIRLConfig(num_rollouts_train=16, num_rollouts_eval=24, reward_layers=2, demo_rollouts=1),
+    ),
+    "cv-anchor-stride": dict(decoder=tiny_decoder(token_stride=2)),
+    "cv-anchor-bimamba-stride": dict(decoder=tiny_decoder(head="bimamba", mamba_layers=1, token_stride=4)),
     "cv-anchor": dict(decoder=tiny_decoder(anchor="cv")),
     "cv-anchor-vanilla": dict(reasoner="none"),
     "none-anchor": dict(decoder=tiny_decoder(anchor="none")),
@@ -56,10 +60,9 @@ def test_variant_forward_backward_and_training(name: str) -> None:
         opt.step()
 
 
-def test_auto_anchor_resolves_by_reasoner_and_grt_needs_qirl() -> None:
-    assert tiny_config().proposal_anchor == "grt"
-    assert tiny_config(reasoner="none").proposal_anchor == "cv"
-    assert tiny_config(reasoner="cross_attention").proposal_anchor == "cv"
+def test_anchor_default_and_bad_values() -> None:
+    assert tiny_config().proposal_anchor == "cv"
+    assert tiny_config(decoder=tiny_decoder(anchor="grt")).proposal_anchor == "grt"
     with pytest.raises(ValueError, match="needs reasoner='qirl'"):
         tiny_config(reasoner="none", decoder=tiny_decoder(anchor="grt"))
     with pytest.raises(ValueError, match="anchor must be"):
@@ -127,15 +130,13 @@ def test_smooth_and_along_path() -> None:
 
 def test_model_grt_anchor_is_the_rollout_path_and_step_speed_is_the_cv_step() -> None:
     torch.manual_seed(0)
-    config = tiny_config()
+    config = tiny_config(decoder=tiny_decoder(anchor="grt"))
     model = FiMModel(config).eval()
     batch = tiny_batch(config, scenes=2, targets=1, speed=6.0)
     torch.testing.assert_close(step_speed(batch), torch.linalg.vector_norm(cv_anchor(batch)[:, 0], dim=-1))
     with torch.no_grad():
         out = model(batch)
         anchor = grt_anchor(out.grt_positions, step_speed(batch), future_steps=config.future_steps)
-        residual = model.proposal_decoder(model.encode(batch), None) if False else None  # noqa: SIM108
-    assert residual is None
     # each proposal is its own GRT's anchor plus a residual that starts near 0 (initialised heads)
     assert float((out.all_proposals - anchor).abs().mean()) < float(anchor.abs().mean())
 
@@ -196,7 +197,7 @@ def test_checkpoints_from_before_the_options_keep_their_model() -> None:
     legacy["decoder"]["cv_anchor"] = False
     assert config_from_dict(migrate_config_dict(legacy)).decoder.anchor == "none"
     # a YAML-like partial dict gets today's defaults
-    assert config_from_dict({"decoder": {"num_modes": 3}}).decoder.anchor == "auto"
+    assert config_from_dict({"decoder": {"num_modes": 3}}).decoder.anchor == "cv"
     # the old model builds and runs
     model = FiMModel(old)
     batch = tiny_batch(old, scenes=1, targets=1)

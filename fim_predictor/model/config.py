@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 GRT_FACTORS: dict[str, float] = {"S": 1.0, "M": 1.5, "L": 2.0}
 Reasoner = Literal["none", "cross_attention", "qirl"]
 Head = Literal["mlp", "mamba", "bimamba"]
-Anchor = Literal["auto", "none", "cv", "grt"]
+Anchor = Literal["none", "cv", "grt"]
 
 
 @dataclass
@@ -131,8 +131,10 @@ class QIRLConfig:
         normalize_irl: Divide the per-scene MaxEnt NLL by ``H_plan + 1`` (a per-cell NLL, comparable across
             horizons and on the scale of the other losses).
         demo_rollouts: In training, this many of the ``L`` GRTs are replaced by the demonstration path (teacher
-            forcing), so from the first step one proposal reads a GRT that leads where the agent went and the
-            decoder learns to follow its GRT; 0 = every GRT sampled. Never applied in eval mode.
+            forcing), so from the first step one proposal reads a GRT that leads where the agent went; never applied
+            in eval mode. 0 (default) = every GRT sampled: with one forced GRT the all-proposal winner was nearly
+            always the forced one, so the proposals of sampled GRTs, the only ones at evaluation, learned little
+            (quickstart: brier-minFDE_6 5.59 against 5.30 without it after 3 epochs, ``benchmarks/RESULTS.md``).
         horizon: Derived, ``= grid.plan_horizon``.
     """
 
@@ -141,7 +143,7 @@ class QIRLConfig:
     reward_layers: int = 3
     eval_seed: int = 0
     normalize_irl: bool = True
-    demo_rollouts: int = 1
+    demo_rollouts: int = 0
     horizon: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
@@ -199,10 +201,12 @@ class DecoderConfig:
         anchor: What each proposal is regressed as an offset from (:mod:`fim_predictor.model.anchors`):
             ``"grt"`` its own GRT, driven at the target's current speed with one constant acceleration that ends on
             the GRT's last cell (each proposal follows its own plan, so proposals are as diverse as the GRTs);
-            ``"cv"`` the target's straight constant-velocity extrapolation (one anchor for all proposals); ``"none"``
-            the origin (the paper's anchor-free wording, heads initialised near 0); ``"auto"`` (default) = ``"grt"``
-            with the QIRL reasoner, the only one that has GRTs, else ``"cv"``. A config of a version before this
-            option with ``cv_anchor: true`` reads as ``"cv"``, else ``"none"``.
+            ``"cv"`` (default) the target's straight constant-velocity extrapolation (one anchor for all proposals;
+            they differ by their GRT-conditioned residuals); ``"none"`` the origin (the paper's anchor-free wording,
+            heads initialised near 0). ``"grt"`` needs the QIRL reasoner and a trained reward: at the quickstart's
+            budget its GRTs, sampled from a still poor reward, spread the modes over 23 m and it trailed ``"cv"``
+            (``benchmarks/RESULTS.md``). A config of a version before this option with ``cv_anchor: true`` reads as
+            ``"cv"``, else ``"none"``.
         token_stride: Future steps per trajectory query token of the refinement and the mode decoder (``r``): the
             (Bi-)Mamba and the refinement's cross-attention run over ``Tf / r`` tokens, each embedding and
             regressing ``r`` consecutive steps. 1 = one token per step (the paper's ``Q_T`` in ``R^{K x Tf x C}``);
@@ -225,7 +229,7 @@ class DecoderConfig:
     refine_layers: int = 1
     proposal_context_attention: bool = True
     kmeans_iterations: int = 10
-    anchor: Anchor = "auto"
+    anchor: Anchor = "cv"
     query_inputs: bool = True
     token_stride: int = 1
     output_scale: float = 1.0
@@ -246,8 +250,8 @@ class DecoderConfig:
             raise ValueError("kmeans_iterations and refine_layers must be >= 0")
         if self.token_stride < 1:
             raise ValueError(f"token_stride must be >= 1, got {self.token_stride}")
-        if self.anchor not in ("auto", "none", "cv", "grt"):
-            raise ValueError(f"anchor must be 'auto', 'none', 'cv' or 'grt', got {self.anchor!r}")
+        if self.anchor not in ("none", "cv", "grt"):
+            raise ValueError(f"anchor must be 'none', 'cv' or 'grt', got {self.anchor!r}")
 
 
 @dataclass
@@ -379,9 +383,7 @@ class FiMConfig:
 
     @property
     def proposal_anchor(self) -> str:
-        """The resolved ``decoder.anchor``: ``"grt"``, ``"cv"`` or ``"none"`` (``"auto"`` decided by the reasoner)."""
-        if self.decoder.anchor == "auto":
-            return "grt" if self.reasoner == "qirl" else "cv"
+        """``decoder.anchor``: ``"grt"``, ``"cv"`` or ``"none"``."""
         return self.decoder.anchor
 
     @property

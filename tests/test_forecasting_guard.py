@@ -1,0 +1,41 @@
+"""Guard of the main job's outcome: a small FiM trained on generated scenes forecasts, with modes that differ.
+
+Trains the quickstart pipeline (``configs/highway.yaml``, ``fim quickstart``) for 6 of its 20 epochs, then
+checks on its held-out validation scenes that FiM beats constant velocity on brier-minFDE_6 and minFDE_6, that the
+probabilities learned something (brier_6 below the uniform (5/6)^2 = 0.694), and that the modes did not collapse
+(endpoint spread and the share of modes farther than 2 m from the winner, :mod:`fim_predictor.metrics.diversity`).
+Accuracy assertions only, no timing; about 6 minutes on 2 cores. Training is deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from fim_predictor.quickstart import main as quickstart
+
+SMALL = [
+    "train.epochs=6",
+    "log.progress=false",
+    "log.tensorboard=false",
+]
+
+
+@pytest.fixture(autouse=True)
+def _mpl(tmp_path, monkeypatch):
+    monkeypatch.setenv("MPLCONFIGDIR", str(tmp_path / "mpl"))
+
+
+def test_small_fim_beats_constant_velocity_with_diverse_modes(tmp_path) -> None:
+    out = tmp_path / "guard"
+    assert quickstart(["--out", str(out), "--pictures", "0", "--set", *SMALL]) == 0
+    rows = json.loads((out / "eval.json").read_text())["rows"]
+    fim, cv = rows["FiM"]["argoverse"], rows["constant velocity"]["argoverse"]
+    assert fim["brier-minFDE_6"] < 0.95 * cv["brier-minFDE_6"], (fim, cv)
+    assert fim["minFDE_6"] < 0.9 * cv["minFDE_6"], (fim, cv)
+    assert fim["brier_6"] < 0.66, fim  # uniform over 6 modes: 0.694
+    summary = json.loads((out / "summary.json").read_text())
+    last = summary["metrics"]  # the trainer's last validation, on the same held-out scenes
+    assert last["spread_6"] > 1.0, last  # metres between two modes' endpoints; collapsed modes: ~0
+    assert last["far-share_6"] > 0.1, last
