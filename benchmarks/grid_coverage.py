@@ -22,9 +22,9 @@ from datetime import UTC, datetime
 
 import numpy as np
 
+from fim_env.geometry import to_local
 from fim_env.grid import GridSpec, demo_path, rasterize_path
 from fim_env.scenes import HighwayConfig, generate_scenes
-from fim_env.geometry import to_local
 from fim_predictor.data.presets import PRESETS
 
 ENVS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
@@ -87,12 +87,13 @@ def main(argv: list[str] | None = None) -> int:
         futures = focal_futures(seconds, args.episodes, args.seed)
         for name, (grid, horizon) in GRIDS.items():
             rows.append({"future_s": seconds, "grid": name, **coverage(futures, grid, horizon)})
-    print("| future | grid | cells | samples | endpoint outside | demo clipped | demo ends on edge | moves (median / p95) |")
+    head = ["future", "grid", "cells", "samples", "endpoint outside", "demo clipped", "demo ends on edge", "moves"]
+    print("| " + " | ".join(head) + " (median / p95) |")
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
-        print(f"| {r['future_s']:.0f} s | {r['grid']} | {r['cells']} | {r['samples']} | {100 * r['endpoint_outside']:.1f}% "
-              f"| {100 * r['demo_clipped']:.1f}% | {100 * r['demo_on_edge']:.1f}% "
-              f"| {r['moves_median']:.0f} / {r['moves_p95']:.0f} |")  # fmt: skip
+        shares = " | ".join(f"{100 * r[k]:.1f}%" for k in ("endpoint_outside", "demo_clipped", "demo_on_edge"))
+        moves = f"{r['moves_median']:.0f} / {r['moves_p95']:.0f}"
+        print(f"| {r['future_s']:.0f} s | {r['grid']} | {r['cells']} | {r['samples']} | {shares} | {moves} |")
     print(json.dumps({"date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"), "rows": rows}))
     return 0
 

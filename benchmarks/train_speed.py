@@ -88,8 +88,9 @@ def worker(root: Path, scenes: int, overrides: list[str]) -> None:
 
     step()  # warm-up
     grid = model_cfg.grid
-    info = {"code": str(Path(fim_predictor.__file__).parents[1]), "batch_size": size, "threads": torch.get_num_threads(),
-            "grid": [grid.height, grid.width, grid.resolution]}  # fmt: skip
+    code = str(Path(fim_predictor.__file__).parents[1])
+    grid_size = [grid.height, grid.width, grid.resolution]
+    info = {"code": code, "batch_size": size, "threads": torch.get_num_threads(), "grid": grid_size}
     print(json.dumps(info), flush=True)
     for line in sys.stdin:
         n = int(line.split()[1])

@@ -152,7 +152,9 @@ def test_teacher_forcing_puts_the_demo_among_the_training_grts_only() -> None:
     with torch.no_grad():
         evaluated = model.eval()(batch)
     assert evaluated.grt_cells.shape[1] == 24
-    sampled = tiny_config(qirl=QIRLConfig(num_rollouts_train=16, num_rollouts_eval=24, reward_layers=2, demo_rollouts=0))
+    sampled = tiny_config(
+        qirl=QIRLConfig(num_rollouts_train=16, num_rollouts_eval=24, reward_layers=2, demo_rollouts=0)
+    )
     free = FiMModel(sampled)
     free.load_state_dict(model.state_dict())
     torch.manual_seed(0)
