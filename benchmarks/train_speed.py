@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -31,16 +30,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 BEFORE_COMMIT = "eb55ba3"  # main on 2026-12-16, before issue 13
 ENVS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 # ------------------------------------------------------------------------------------------------- the worker
@@ -151,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker is not None:
         worker(args.worker, args.scenes, args.set)
         return 0
+    from model_speed import cpu_name  # this folder is on sys.path when run as a script
+
     with tempfile.TemporaryDirectory() as tmp:
         before_code = export_revision(args.before, Path(tmp))
         workers = {
@@ -170,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                 proc.wait()
     result = {
         "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-        "cpu": _cpu(),
+        "cpu": cpu_name(),
         "cores": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0],
         "before": args.before,
