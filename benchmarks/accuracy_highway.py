@@ -68,8 +68,9 @@ SINGLE_MODE_MR = "MR_1"
 """Constant velocity's miss rate (FDE > 2 m, one mode): the corpus hardness check of the issue (>= 30%)."""
 
 # ---------------------------------------------------------------------- variants (the paper's ablation tables)
-# Overrides on the benchmark's base model (configs/highway.yaml: hidden 64, QIRL, OGM, refinement, Bi-Mamba x2,
-# mode self-attention, cv_anchor). The full model is the same in every table, so its runs are shared.
+# Overrides on the benchmark's base model (configs/highway.yaml: hidden 64, QIRL, OGM, refinement, Bi-Mamba x2 with
+# token_stride 3, mode self-attention, constant-velocity anchor). The full model is the same in every table, so its
+# runs are shared. Corpora built before the 32 x 20 grid of 4 m (issue 13) must be rebuilt for it.
 FULL: dict[str, Any] = {}
 VARIANTS: dict[str, dict[str, Any]] = {
     "full": FULL,

@@ -93,7 +93,7 @@ def test_overrides_use_yaml_semantics() -> None:
     assert config["train"]["epochs"] == 3
     assert config["data"]["highway"]["env_ids"] == ["highway-v0", "merge-v0"]
     model = model_config(config)
-    assert model.grid.height == 48 and model.grid.agent_cell == (12, 16) and model.decoder.head == "mlp"
+    assert model.grid.height == 48 and model.grid.agent_cell == (12, 10) and model.decoder.head == "mlp"
     assert parse_value("1e-3") == pytest.approx(1e-3) and parse_value("true") is True and parse_value("x") == "x"
 
 
