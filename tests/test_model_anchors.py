@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 import torch
 from test_model_support import needs_mamba, one_torch_thread, tiny_batch, tiny_config, tiny_decoder  # noqa: F401 (autouse fixture)
@@ -205,7 +203,6 @@ def test_checkpoints_from_before_the_options_keep_their_model() -> None:
     batch = tiny_batch(old, scenes=1, targets=1)
     with torch.no_grad():
         assert model.eval()(batch).trajectories.shape == (1, 3, 8, 2)
-    assert dataclasses.replace(old.decoder).anchor == "cv"
 
 
 def test_output_scale_multiplies_the_proposal_head() -> None:

@@ -69,8 +69,8 @@ def along_path(points: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
     lo = hi - 1  # [..., T]
     a0, a1 = arc.gather(-1, lo), arc.gather(-1, hi)  # [..., T]
     frac = ((distance - a0) / (a1 - a0).clamp(min=1e-6)).clamp(0.0, 1.0)[..., None]  # [..., T, 1]
-    idx = lambda i: i[..., None].expand(*i.shape, 2)  # noqa: E731
-    p0, p1 = points.gather(-2, idx(lo)), points.gather(-2, idx(hi))  # [..., T, 2]
+    p0 = points.gather(-2, lo[..., None].expand(*lo.shape, 2))  # [..., T, 2]
+    p1 = points.gather(-2, hi[..., None].expand(*hi.shape, 2))  # [..., T, 2]
     return p0 + frac * (p1 - p0)  # [..., T, 2]
 
 
