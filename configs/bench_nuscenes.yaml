@@ -17,7 +17,7 @@ model:
   encoder: {context_layers: 2, dropout: 0.0, input_scale: 1.0, kinematics: false}
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
-  decoder: {head: bimamba, mamba_layers: 2, anchor: cv, query_inputs: false}   # the shipped model's architecture
+  decoder: {head: bimamba, mamba_layers: 2, anchor: cv, query_inputs: false, relative_scores: false}   # the shipped model's architecture
 data:
   source: shards
   train: null

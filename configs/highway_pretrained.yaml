@@ -14,7 +14,7 @@ model:
   encoder: {context_layers: 2, dropout: 0.0, input_scale: 1.0, kinematics: false}
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
-  decoder: {head: bimamba, mamba_layers: 2, anchor: cv, query_inputs: false}
+  decoder: {head: bimamba, mamba_layers: 2, anchor: cv, query_inputs: false, relative_scores: false}
   loss: {cls_on: probabilities, cls_ce_weight: 0.0, proposal_weight: 0.0, refined_winner: proposal}
 data:
   source: highway

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import io
+import math
 import os
 import typing
 from dataclasses import dataclass
@@ -95,6 +96,8 @@ class Checkpoint:
         data_state: Data position: ``epoch``, ``batch`` (batches of that epoch done), ``seed``.
         train_config: The full resolved training config (the YAML as a dict).
         metrics: Validation metrics at save time.
+        ema_state: The moving average of the weights (``optim.ema_decay``; see
+            :mod:`fim_predictor.training.ema`), or None.
     """
 
     config: FiMConfig
@@ -107,6 +110,16 @@ class Checkpoint:
     data_state: dict | None = None
     train_config: dict | None = None
     metrics: dict[str, float] | None = None
+    ema_state: dict[str, torch.Tensor] | None = None
+
+    @property
+    def weights(self) -> dict[str, torch.Tensor]:
+        """The weights to predict with: the moving average when the run kept one, else ``model_state``."""
+        if self.ema_state:
+            from fim_predictor.training.ema import averaged_weights
+
+            return averaged_weights(self.ema_state)
+        return self.model_state
 
 
 # ------------------------------------------------------------------------------------------------ config dicts
@@ -132,7 +145,7 @@ def config_to_dict(config: FiMConfig) -> dict[str, Any]:
 LEGACY_VALUES: dict[str, dict[str, Any]] = {
     "encoder": {"input_scale": 1.0, "kinematics": False},
     "qirl": {"demo_rollouts": 0},
-    "decoder": {"anchor": "none", "query_inputs": False},
+    "decoder": {"anchor": "none", "query_inputs": False, "grt_query": False, "relative_scores": False},
     "loss": {"proposal_weight": 0.0, "refined_winner": "proposal", "cls_on": "probabilities", "cls_ce_weight": 0.0},
 }
 
@@ -159,11 +172,81 @@ def migrate_config_dict(data: Any) -> Any:
     return out
 
 
+# The largest value of each size field of a model config read from a file (a checkpoint or a training config),
+# far above any FiM trained with this toolkit (the presets: hidden 128, a 48 x 32 grid, 256 rollouts). A file asking
+# for more is refused before a model is built: a 2.9 KB checkpoint with hidden_size=32768 asked for a 444 GiB model.
+SIZE_LIMITS: dict[str, int] = {
+    "hidden_size": 2048,
+    "history_steps": 1000,
+    "future_steps": 1000,
+    "ogm_steps": 1000,
+    "encoder.agent_scales": 16,
+    "encoder.agent_blocks": 32,
+    "encoder.map_layers": 32,
+    "encoder.context_layers": 32,
+    "encoder.num_heads": 64,
+    "encoder.rpe_hidden": 1024,
+    "encoder.num_agent_types": 1024,
+    "encoder.num_lane_types": 1024,
+    "grid.height": 1024,
+    "grid.width": 1024,
+    "grid.num_cells": 1 << 18,  # e.g. 512 x 512: every cell is a token of the grid reasoner
+    "grid.plan_horizon": 1000,
+    "grid.layers": 32,
+    "qirl.num_rollouts_train": 10_000,
+    "qirl.num_rollouts_eval": 10_000,
+    "qirl.reward_layers": 32,
+    "qirl.demo_rollouts": 10_000,
+    "ogm.base_channels": 1024,
+    "ogm.levels": 8,
+    "decoder.num_modes": 256,
+    "decoder.num_proposal_queries": 10_000,
+    "decoder.mamba_layers": 32,
+    "decoder.mamba_state": 1024,
+    "decoder.refine_layers": 32,
+    "decoder.kmeans_iterations": 10_000,
+    "decoder.token_stride": 1000,
+}
+
+
+def check_config_values(config: FiMConfig) -> None:
+    """Check the types and sizes of a model config's fields (see :data:`SIZE_LIMITS`); nothing is allocated.
+
+    Raises:
+        ValueError: Naming the first field that is not of its type (an integer where one is expected, a finite
+            number for a float) or exceeds its limit.
+    """
+
+    def walk(obj: Any, prefix: str) -> None:
+        hints = typing.get_type_hints(type(obj))
+        for f in dataclasses.fields(obj):
+            name, value, hint = f"{prefix}{f.name}", getattr(obj, f.name), hints.get(f.name)
+            if dataclasses.is_dataclass(value):
+                walk(value, f"{name}.")
+                continue
+            if hint in (int, int | None) and value is not None:
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise ValueError(f"model config {name} must be an integer, got {value!r}")
+            elif hint is float and (isinstance(value, bool) or not isinstance(value, int | float)):
+                raise ValueError(f"model config {name} must be a number, got {value!r}")
+            elif hint is float and not math.isfinite(value):
+                raise ValueError(f"model config {name} must be a finite number, got {value!r}")
+            limit = SIZE_LIMITS.get(name)
+            if limit is not None and value is not None and value > limit:
+                raise ValueError(
+                    f"model config {name}={value} exceeds this toolkit's limit of {limit} (checked before a model is "
+                    "built, so that a corrupt file cannot ask for an oversized one)"
+                )
+
+    walk(config, "")
+
+
 def config_from_dict(data: dict[str, Any]) -> FiMConfig:
     """Rebuild a :class:`FiMConfig` from :func:`config_to_dict` output (or a partial dict: missing = default).
 
     Raises:
-        ValueError: For an unknown key (naming it and the valid ones) or an invalid value.
+        ValueError: For an unknown key (naming it and the valid ones), an invalid value, or a size beyond
+            :data:`SIZE_LIMITS` (checked before any model is built).
     """
     if not isinstance(data, dict):
         raise ValueError(f"a model config must be a mapping, got {type(data).__name__}")
@@ -176,7 +259,9 @@ def config_from_dict(data: dict[str, Any]) -> FiMConfig:
             kwargs[key] = _sub_from_dict(key, value)
         else:
             kwargs[key] = value
-    return FiMConfig(**kwargs)
+    config = FiMConfig(**kwargs)  # holds no tensors: checking its sizes afterwards allocates nothing big
+    check_config_values(config)
+    return config
 
 
 def _sub_from_dict(name: str, value: Any) -> Any:
@@ -232,6 +317,9 @@ def _payload(checkpoint: Checkpoint) -> dict[str, Any]:
         "data_state": checkpoint.data_state,
         "train_config": checkpoint.train_config,
         "metrics": None if checkpoint.metrics is None else {k: float(v) for k, v in checkpoint.metrics.items()},
+        "ema_state": None
+        if checkpoint.ema_state is None
+        else {k: v.detach().cpu() for k, v in checkpoint.ema_state.items()},
     }
 
 
@@ -352,6 +440,7 @@ def load_checkpoint(path: str | os.PathLike[str], *, map_location: str | torch.d
             data_state=payload.get("data_state"),
             train_config=payload.get("train_config"),
             metrics=payload.get("metrics"),
+            ema_state=payload.get("ema_state"),
         )
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(f"checkpoint {p} is malformed: {error}") from error
@@ -380,7 +469,7 @@ def load_model(
             raise CheckpointError(f"checkpoint {path} was trained with another model config: {shown}")
     model = FiMModel(checkpoint.config)
     try:
-        model.load_state_dict(checkpoint.model_state)
+        model.load_state_dict(checkpoint.weights)
     except RuntimeError as error:
         raise CheckpointError(f"checkpoint {path}: weights do not fit the model: {error}") from error
     return model.to(device).eval()

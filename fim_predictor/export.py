@@ -1,8 +1,8 @@
 """``python -m fim_predictor.export SRC DST``: a training checkpoint without its optimiser, scheduler and RNG state.
 
-What remains (model config, weights, step, training config, validation metrics) is all that ``evaluate`` and
-``predict`` need, at about a third of the size; the result is written atomically with its content hash like any
-checkpoint. This is how the shipped ``fim_predictor/assets/fim_highway.pt`` is made
+What remains (model config, the weights to predict with, step, training config, validation metrics) is all that
+``evaluate`` and ``predict`` need, at about a third of the size; the result is written atomically with its content
+hash like any checkpoint. This is how the shipped ``fim_predictor/assets/fim_highway.pt`` is made
 (``configs/highway_pretrained.yaml``).
 """
 
@@ -24,7 +24,15 @@ def export_weights(source: str | Path, target: str | Path) -> Path:
         CheckpointWriteError: If ``target`` cannot be written (an existing file there stays intact).
     """
     checkpoint = load_checkpoint(source)
-    slim = replace(checkpoint, optimizer_state=None, scheduler_state=None, rng_state=None, data_state=None)
+    slim = replace(
+        checkpoint,
+        model_state=checkpoint.weights,  # the moving average when the run kept one (optim.ema_decay)
+        ema_state=None,
+        optimizer_state=None,
+        scheduler_state=None,
+        rng_state=None,
+        data_state=None,
+    )
     return save_checkpoint(target, slim)
 
 

@@ -8,18 +8,47 @@ Examples::
     python -m fim_predictor.train --config configs/bench_nuscenes.yaml --init-from fim_predictor/assets/fim_highway.pt \
         --set data.train=data/ns_train data.val=data/ns_val
     torchrun --nproc_per_node 2 -m fim_predictor.train --config configs/av2.yaml --out runs/av2
+
+A run folder that already holds a run (its checkpoints, logs or config) is refused unless ``--resume`` continues
+that run or ``--overwrite`` starts it over (a new run there would silently replace its logs).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+from pathlib import Path
 
 from fim_predictor.checkpoint import CheckpointError
 from fim_predictor.training.config import ConfigError, dump, load_config
 
-__all__ = ["main", "make_parser"]
+__all__ = ["RUN_FILES", "check_run_folder", "main", "make_parser"]
+
+RUN_FILES = ("last.pt", "best.pt", "train_log.csv", "val_log.csv", "config.yaml", "summary.json")
+"""Files whose presence means a folder holds a run."""
+
+_STALE_ON_OVERWRITE = ("last.pt", "best.pt", "summary.json", "init_from.json")  # the logs the new run replaces itself
+
+
+def check_run_folder(out: Path, *, resume: str | None, overwrite: bool) -> None:
+    """Refuse to start a new run where one already is, unless it is resumed or explicitly overwritten.
+
+    Raises:
+        ConfigError: If ``out`` is a file, or holds a run (:data:`RUN_FILES`) and neither ``resume`` nor
+            ``overwrite`` is given.
+    """
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"run folder {out} is a file; expected a folder (set --out)")
+    if resume is not None or overwrite or not out.is_dir():
+        return
+    found = [name for name in RUN_FILES if (out / name).exists()]
+    if found:
+        raise ConfigError(
+            f"run folder {out} already holds a run ({', '.join(found)}); pass --resume auto to continue it, "
+            "--overwrite to start it over (its logs and checkpoints are replaced), or another --out"
+        )
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -37,7 +66,13 @@ def make_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override config keys, values parsed as YAML (train.epochs=3 log.tensorboard=false model.grid.height=48)",
     )
-    parser.add_argument("--resume", metavar="PATH|auto", help="continue from a checkpoint, or auto: <out>/last.pt")
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument("--resume", metavar="PATH|auto", help="continue from a checkpoint, or auto: <out>/last.pt")
+    start.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start a new run even if the run folder holds one (its logs and checkpoints are replaced)",
+    )
     parser.add_argument(
         "--init-from",
         metavar="PATH",
@@ -65,6 +100,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.print_config:
         print(dump(config), end="")
         return 0
+    out = Path(config["out"])
+    try:
+        check_run_folder(out, resume=args.resume, overwrite=args.overwrite)
+        if args.overwrite and os.environ.get("RANK", "0") == "0":  # torchrun: one rank removes, before any writes
+            for name in _STALE_ON_OVERWRITE:  # a killed new run must not leave the old one's checkpoints to resume
+                (out / name).unlink(missing_ok=True)
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"error: cannot clear run folder {out}: {error}", file=sys.stderr)
+        return 1
     from fim_predictor.training.data import EmptySplitError
     from fim_predictor.training.trainer import NonFiniteLossError, train
 

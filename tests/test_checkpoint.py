@@ -171,3 +171,41 @@ def test_export_keeps_only_what_inference_needs(tmp_path):
     for name, value in model.state_dict().items():
         assert torch.equal(loaded.state_dict()[name], value), name
     assert export_main([str(tmp_path / "missing.pt"), str(tmp_path / "x.pt")]) == 1
+
+
+def _checkpoint_with_config(path, change) -> None:
+    """A checkpoint file with a valid hash whose stored model config has been edited by ``change``."""
+    import hashlib
+    import io
+
+    ck, _ = _checkpoint()
+    payload = ckpt._payload(ck)
+    change(payload["config"])
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    data = buffer.getvalue()
+    path.write_bytes(ckpt._MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda c: c.update(hidden_size=32768), "hidden_size=32768 exceeds"),
+        (lambda c: c["grid"].update(height=1000, width=1000), "grid.num_cells=1000000 exceeds"),
+        (lambda c: c["encoder"].update(context_layers=10_000), "encoder.context_layers=10000 exceeds"),
+        (lambda c: c["qirl"].update(num_rollouts_eval=10**7), "qirl.num_rollouts_eval=10000000 exceeds"),
+        (lambda c: c["decoder"].update(num_modes=5000), "decoder.num_modes=5000 exceeds"),
+        (lambda c: c.update(hidden_size=32.0), "hidden_size must be an integer"),
+        (lambda c: c["loss"].update(cls_weight=float("nan")), "loss.cls_weight must be a finite number"),
+    ],
+)
+def test_config_sizes_are_bounded_before_a_model_is_built(tmp_path, monkeypatch, change, message) -> None:
+    path = tmp_path / "big.pt"
+    _checkpoint_with_config(path, change)
+
+    def no_model(*args, **kwargs):
+        raise AssertionError("a model was built from the oversized config")
+
+    monkeypatch.setattr(ckpt, "FiMModel", no_model)
+    with pytest.raises(CheckpointError, match=f"big.pt is malformed: model config {message}"):
+        load_model(path)

@@ -21,6 +21,11 @@ VARIANTS = {
     "cv-anchor-stride": dict(decoder=tiny_decoder(token_stride=2)),
     "cv-anchor-bimamba-stride": dict(decoder=tiny_decoder(head="bimamba", mamba_layers=1, token_stride=4)),
     "cv-anchor": dict(decoder=tiny_decoder(anchor="cv")),
+    "cv-anchor-grt-query": dict(decoder=tiny_decoder(anchor="cv", grt_query=True)),
+    "grt-anchor-grt-query": dict(decoder=tiny_decoder(anchor="grt", grt_query=True)),
+    "blend-anchor": dict(decoder=tiny_decoder(anchor="blend")),
+    "blend-anchor-grt-query": dict(decoder=tiny_decoder(anchor="blend", grt_query=True)),
+    "vanilla-grt-query-ignored": dict(reasoner="none", decoder=tiny_decoder(grt_query=True)),
     "cv-anchor-vanilla": dict(reasoner="none"),
     "none-anchor": dict(decoder=tiny_decoder(anchor="none")),
     "no-refinement": dict(decoder=tiny_decoder(refinement=False)),
@@ -162,6 +167,53 @@ def test_teacher_forcing_puts_the_demo_among_the_training_grts_only() -> None:
     assert torch.equal(a[:, 2:], b[:, 2:])  # the other GRTs are the same samples
 
 
+def test_grt_query_gives_each_proposal_the_geometry_of_its_own_grt() -> None:
+    torch.manual_seed(0)
+    config = tiny_config(decoder=tiny_decoder(anchor="cv", grt_query=True))
+    model = FiMModel(config).eval()
+    batch = tiny_batch(config, scenes=2, targets=1, speed=6.0)
+    with torch.no_grad():
+        out = model(batch)
+        paths = model.grt_paths(batch, _Reasoned(out.grt_positions))  # [B, L, Tf, 2]
+        context = model.encode(batch)
+        decoder = model.proposal_decoder
+        anchor = model.anchors(batch, None)  # [B, 1, Tf, 2]: cv, one for all proposals
+        with_path = decoder.query_terms(context, anchor, paths)  # [B, L, C]
+        without = decoder.query_terms(context, anchor)  # [B, 1, C]
+    torch.testing.assert_close(paths, grt_anchor(out.grt_positions, step_speed(batch), future_steps=8))
+    # the query term is a function of the GRT's path: equal paths give equal terms, different ones differ
+    flat = paths.flatten(2)  # [B, L, Tf*2]
+    same = (flat[:, :, None] - flat[:, None]).abs().amax(-1) < 1e-6  # [B, L, L]
+    gap = (with_path[:, :, None] - with_path[:, None]).abs().amax(-1)  # [B, L, L]
+    assert bool((gap[same] < 1e-5).all()) and bool((gap[~same] > 1e-6).all()) and bool((~same).any())
+    assert without.shape[1] == 1 and not torch.allclose(with_path, without.expand_as(with_path))
+
+
+def test_blend_anchor_starts_halfway_between_cv_and_the_grt_and_learns_the_mix() -> None:
+    torch.manual_seed(0)
+    config = tiny_config(decoder=tiny_decoder(anchor="blend"))
+    model = FiMModel(config)
+    batch = tiny_batch(config, scenes=2, targets=1, speed=6.0)
+    out = model(batch, generator=torch.Generator().manual_seed(0))
+    paths = grt_anchor(out.grt_positions, step_speed(batch), future_steps=8)  # [B, L, Tf, 2]
+    blend = model.anchors(batch, _Reasoned(out.grt_positions), paths)
+    torch.testing.assert_close(blend, 0.5 * (cv_anchor(batch)[:, None] + paths))
+    model.loss(batch, out).total.backward()
+    assert model.anchor_mix.grad is not None and float(model.anchor_mix.grad) != 0.0
+    with torch.no_grad():
+        model.anchor_mix.fill_(20.0)  # all the way to the GRTs
+    torch.testing.assert_close(model.anchors(batch, _Reasoned(out.grt_positions), paths), paths)
+    with pytest.raises(ValueError, match="needs reasoner='qirl'"):
+        tiny_config(reasoner="none", decoder=tiny_decoder(anchor="blend"))
+
+
+class _Reasoned:
+    """The one field of a Reasoning that ``FiMModel.grt_paths`` reads."""
+
+    def __init__(self, positions: torch.Tensor) -> None:
+        self.positions = positions
+
+
 def test_refined_winner_own_differs_from_the_proposals_winner() -> None:
     torch.manual_seed(0)
     config = tiny_config()
@@ -183,7 +235,7 @@ def test_checkpoints_from_before_the_options_keep_their_model() -> None:
     for section, keys in {
         "encoder": ["input_scale", "kinematics"],
         "qirl": ["demo_rollouts"],
-        "decoder": ["anchor", "query_inputs", "token_stride"],
+        "decoder": ["anchor", "query_inputs", "token_stride", "grt_query", "relative_scores"],
         "loss": ["proposal_weight", "refined_winner"],
     }.items():
         for key in keys:
@@ -192,6 +244,7 @@ def test_checkpoints_from_before_the_options_keep_their_model() -> None:
     legacy["loss"]["cls_on"], legacy["loss"]["cls_ce_weight"] = "probabilities", 0.0
     old = config_from_dict(migrate_config_dict(legacy))
     assert old.decoder.anchor == "cv" and old.decoder.query_inputs is False and old.decoder.token_stride == 1
+    assert old.decoder.grt_query is False and old.decoder.relative_scores is False
     assert old.encoder.input_scale == 1.0 and old.encoder.kinematics is False and old.qirl.demo_rollouts == 0
     assert old.loss.proposal_weight == 0.0 and old.loss.refined_winner == "proposal"
     legacy["decoder"]["cv_anchor"] = False

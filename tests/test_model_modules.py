@@ -197,3 +197,29 @@ def test_grid_config_derives_agent_cell() -> None:
     g = GridConfig(height=16, width=10)
     assert g.agent_cell == (4, 5) and g.num_cells == 160
     assert g.spec.agent_cell == (4, 5)
+
+
+def test_relative_score_head_starts_at_the_cluster_shares_and_sees_mode_differences() -> None:
+    from fim_predictor.model.mode_decoder import ScoreHead
+
+    torch.manual_seed(0)
+    head = ScoreHead(8, relative=True)
+    sizes = torch.tensor([[0.5, 0.25, 0.125, 0.125], [0.7, 0.1, 0.1, 0.1]])  # [B, K] shares of L
+    features = torch.randn(2, 4, 8) + 5.0  # a large common part, as in trained mode features
+    with torch.no_grad():
+        head.net[-1].weight.zero_()
+        head.net[-1].bias.zero_()
+    torch.testing.assert_close(torch.softmax(head(features, sizes), -1), sizes)
+    # a shift common to every mode changes only the uncentred input; the centred one is unchanged
+    torch.manual_seed(1)
+    fresh = ScoreHead(8, relative=True)
+    a, b = fresh(features, sizes), fresh(features + 3.0, sizes)
+    assert not torch.allclose(a, b)
+    with torch.no_grad():
+        fresh.net[0].weight[:, 8:16] = 0.0  # drop the uncentred copy: the logits ignore the common shift
+    torch.testing.assert_close(fresh(features, sizes), fresh(features + 3.0, sizes))
+    # an empty cluster gets a finite, low logit
+    empty = head(features, torch.tensor([[1.0, 0.0, 0.0, 0.0], [0.25, 0.25, 0.25, 0.25]]))
+    assert torch.isfinite(empty).all() and float(empty[0, 1]) < float(empty[0, 0])
+    plain = ScoreHead(8)
+    assert plain.prior_weight is None and plain.net[0].in_features == 9 and head.net[0].in_features == 17

@@ -120,12 +120,52 @@ def test_bad_keys_and_values(override: str, message: str | None) -> None:
         load_config(CONFIGS / "highway.yaml", [override])
 
 
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("train.val_batch_size=-1", r"train.val_batch_size must be >= 1 \(or null\), got -1"),
+        ("train.threads=-1", r"train.threads must be >= 1 \(or null\)"),
+        ("train.threads=two", "train.threads must be an integer"),
+        ("log.every=0", "log.every must be >= 1, got 0"),
+        ("optim.grad_clip=.nan", "optim.grad_clip must be a finite number, got nan"),
+        ("optim.min_lr_ratio=.nan", "optim.min_lr_ratio must be a finite number"),
+        ("optim.min_lr_ratio=1.5", r"optim.min_lr_ratio must be in \[0, 1\], got 1.5"),
+        ("optim.weight_decay=-1", "optim.weight_decay must be >= 0, got -1"),
+        ("optim.lr=.inf", "optim.lr must be a finite number"),
+        ("optim.lr=0", "optim.lr must be > 0"),
+        ("optim.betas=[0.9, 1.0]", r"every value of optim.betas must be in \[0, 1\)"),
+        ("train.metrics_k=[6, 0]", "every value of train.metrics_k must be >= 1"),
+        ("train.max_steps=0", "train.max_steps must be >= 1"),
+        ("data.highway.episode_seconds=0", "data.highway.episode_seconds must be > 0"),
+        ("model.hidden_size=32768", "hidden_size=32768 exceeds this toolkit's limit"),
+        ("model.loss.reg_weight=.nan", "model config loss.reg_weight must be a finite number"),
+    ],
+)
+def test_settings_out_of_range(override: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        load_config(CONFIGS / "highway.yaml", [override])
+
+
+@pytest.mark.parametrize("value", ["!!python/name:os.system", "!!python/object/apply:os.system [ls]", "{a: [1"])
+def test_overrides_must_be_plain_yaml(value: str, capsys) -> None:
+    with pytest.raises(ConfigError, match="is not plain YAML"):
+        load_config(None, [f"train.epochs={value}"])
+    assert fim_main(["train", "--set", f"train.epochs={value}", "--print-config"]) == 2
+    assert "is not plain YAML" in capsys.readouterr().err
+
+
 def test_bad_yaml_file(tmp_path) -> None:
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "none.yaml")
     (tmp_path / "bad.yaml").write_text("train: [1, 2\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(tmp_path / "bad.yaml")
+    (tmp_path / "latin1.yaml").write_bytes("train: {epochs: 2}  # caf\xe9\n".encode("latin-1"))
+    with pytest.raises(ConfigError, match="latin1.yaml is not UTF-8"):
+        load_config(tmp_path / "latin1.yaml")
+    (tmp_path / "python.yaml").write_text("train: !!python/object/apply:os.system [ls]\n")
+    with pytest.raises(ConfigError, match="python.yaml is not valid YAML"):
+        load_config(tmp_path / "python.yaml")
     (tmp_path / "unknown.yaml").write_text("trian: {epochs: 2}\n")
     with pytest.raises(ConfigError, match="unknown config key 'trian'"):
         load_config(tmp_path / "unknown.yaml")

@@ -203,3 +203,27 @@ def test_nan_loss_skip_policy_counts(tmp_path, cache, monkeypatch) -> None:
     _nan_at(monkeypatch, set(range(1, 100)))
     with pytest.raises(NonFiniteLossError, match="max_skipped"):
         train(_config(tmp_path, cache, "train.max_steps=6", "train.nan_policy=skip", "train.max_skipped=1", name="b"))
+
+
+def test_existing_run_folder_needs_resume_or_overwrite(tmp_path, cache, capsys) -> None:
+    from fim_predictor.train import main as train_main
+
+    cfg = str(tiny_yaml(tmp_path / "r.yaml", tmp_path / "run", cache, max_steps=2))
+    assert train_main(["--config", cfg]) == 0
+    log = (tmp_path / "run" / "train_log.csv").read_text()
+    capsys.readouterr()
+    assert train_main(["--config", cfg]) == 2  # a rerun of the same command must not wipe the logs
+    err = capsys.readouterr().err
+    assert "already holds a run" in err and "--resume auto" in err and "--overwrite" in err
+    assert (tmp_path / "run" / "train_log.csv").read_text() == log
+    assert train_main(["--config", cfg, "--resume", "auto"]) == 0
+    assert (tmp_path / "run" / "train_log.csv").read_text() == log  # the finished run, continued: nothing to add
+    assert train_main(["--config", cfg, "--set", "train.max_steps=1", "--overwrite"]) == 0
+    assert [r["step"] for r in read_csv(tmp_path / "run" / "train_log.csv")] == ["1"]
+    assert load_checkpoint(tmp_path / "run" / "last.pt").step == 1
+    with pytest.raises(SystemExit):
+        train_main(["--config", cfg, "--resume", "auto", "--overwrite"])
+    (tmp_path / "file").write_text("x")
+    capsys.readouterr()
+    assert train_main(["--config", cfg, "--out", str(tmp_path / "file")]) == 2
+    assert "is a file" in capsys.readouterr().err

@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 GRT_FACTORS: dict[str, float] = {"S": 1.0, "M": 1.5, "L": 2.0}
 Reasoner = Literal["none", "cross_attention", "qirl"]
 Head = Literal["mlp", "mamba", "bimamba"]
-Anchor = Literal["none", "cv", "grt"]
+Anchor = Literal["none", "cv", "grt", "blend"]
 
 
 @dataclass
@@ -193,6 +193,9 @@ class DecoderConfig:
         mamba_layers: Mamba depth (the paper: 4 best, 2 and 8 worse).
         mamba_state: Mamba ``d_state``.
         mode_self_attention: Self-attention over the K mode tokens.
+        relative_scores: Mode logits from the mode features centred over the modes (beside the features) plus a
+            learned multiple of the log cluster share (:class:`~fim_predictor.model.mode_decoder.ScoreHead`); off in
+            checkpoints made before it.
         refinement: Refine the K proposals (trajectory queries + mode decoder + offsets); off: ``Y = proposals``.
         refine_layers: DETR-like cross-attention layers of the trajectory queries over the context.
         proposal_context_attention: Proposal queries also cross-attend to the context tokens (always on for
@@ -205,14 +208,21 @@ class DecoderConfig:
             they differ by their GRT-conditioned residuals); ``"none"`` the origin (the paper's anchor-free wording,
             heads initialised near 0). ``"grt"`` needs the QIRL reasoner and a trained reward: at the quickstart's
             budget its GRTs, sampled from a still poor reward, spread the modes over 23 m and it trailed ``"cv"``
-            (``benchmarks/RESULTS.md``). A config of a version before this option with ``cv_anchor: true`` reads as
-            ``"cv"``, else ``"none"``.
+            (``benchmarks/RESULTS.md``). ``"blend"``: ``cv + sigmoid(m) (grt - cv)`` with one learned ``m``
+            (starting at 0, halfway): proposals start as diverse as half their GRTs, never all on one line, and
+            training moves the mix toward the GRTs as far as they help (needs QIRL). A config of a version before
+            this option with ``cv_anchor: true`` reads as ``"cv"``, else ``"none"``.
         token_stride: Future steps per trajectory query token of the refinement and the mode decoder (``r``): the
             (Bi-)Mamba and the refinement's cross-attention run over ``Tf / r`` tokens, each embedding and
             regressing ``r`` consecutive steps. 1 = one token per step (the paper's ``Q_T`` in ``R^{K x Tf x C}``);
             3 runs the Mamba over 10 instead of 30 tokens at 3 s. ``Tf`` must be a multiple of it.
         query_inputs: Proposal queries add an embedding of their anchor and of the target's token
             (:class:`~fim_predictor.model.proposal_decoder.ProposalDecoder`); off in checkpoints made before it.
+        grt_query: Each proposal query also embeds its own GRT as a timed path (the ``"grt"`` anchor's
+            trajectory, :func:`~fim_predictor.model.anchors.grt_anchor`), whatever the proposals are residuals of:
+            with ``anchor="cv"`` the proposals share one anchor, and this gives each query the geometry of its own
+            plan as an input rather than only a max-pool of its cells' features. Needs ``query_inputs``; ignored
+            without the QIRL reasoner (no GRTs).
         output_scale: Metres per unit of the proposal regression head's output (1.0 = raw metres, the heads
             initialised near 0); e.g. 10.0 predicts in units of 10 m, which reaches the tens of metres of a
             3 s highway future in fewer steps.
@@ -225,12 +235,14 @@ class DecoderConfig:
     mamba_layers: int = 4
     mamba_state: int = 16
     mode_self_attention: bool = True
+    relative_scores: bool = True
     refinement: bool = True
     refine_layers: int = 1
     proposal_context_attention: bool = True
     kmeans_iterations: int = 10
     anchor: Anchor = "cv"
     query_inputs: bool = True
+    grt_query: bool = False
     token_stride: int = 1
     output_scale: float = 1.0
     future_steps: int = field(init=False, default=0)
@@ -250,8 +262,8 @@ class DecoderConfig:
             raise ValueError("kmeans_iterations and refine_layers must be >= 0")
         if self.token_stride < 1:
             raise ValueError(f"token_stride must be >= 1, got {self.token_stride}")
-        if self.anchor not in ("none", "cv", "grt"):
-            raise ValueError(f"anchor must be 'none', 'cv' or 'grt', got {self.anchor!r}")
+        if self.anchor not in ("none", "cv", "grt", "blend"):
+            raise ValueError(f"anchor must be 'none', 'cv', 'grt' or 'blend', got {self.anchor!r}")
 
 
 @dataclass
@@ -378,12 +390,15 @@ class FiMConfig:
                 f"future_steps ({self.future_steps}) must be a multiple of decoder.token_stride "
                 f"({self.decoder.token_stride})"
             )
-        if self.decoder.anchor == "grt" and self.reasoner != "qirl":
-            raise ValueError(f"decoder.anchor='grt' needs reasoner='qirl' (the GRTs), got reasoner={self.reasoner!r}")
+        if self.decoder.anchor in ("grt", "blend") and self.reasoner != "qirl":
+            raise ValueError(
+                f"decoder.anchor={self.decoder.anchor!r} needs reasoner='qirl' (the GRTs), "
+                f"got reasoner={self.reasoner!r}"
+            )
 
     @property
     def proposal_anchor(self) -> str:
-        """``decoder.anchor``: ``"grt"``, ``"cv"`` or ``"none"``."""
+        """``decoder.anchor``: ``"grt"``, ``"blend"``, ``"cv"`` or ``"none"``."""
         return self.decoder.anchor
 
     @property

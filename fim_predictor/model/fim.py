@@ -97,11 +97,14 @@ class FiMModel(nn.Module):
             has_positions=config.reasoner == "qirl",
             query_inputs=dec.query_inputs,
             has_anchor=config.proposal_anchor != "none",
+            has_path=dec.grt_query and config.reasoner == "qirl",
         )
+        # decoder.anchor="blend": the logit of the share of the GRT path in each anchor (0: halfway)
+        self.anchor_mix = nn.Parameter(torch.zeros(())) if config.proposal_anchor == "blend" else None
         self.occupancy_head = OccupancyHead(config.ogm, c) if config.use_ogm else None
         self.trajectory_queries = TrajectoryQueries(dec, enc, c) if dec.refinement else None
         self.mode_decoder = ModeDecoder(dec, enc, c) if dec.refinement else None
-        self.proposal_score_head = None if dec.refinement else ScoreHead(c)
+        self.proposal_score_head = None if dec.refinement else ScoreHead(c, relative=dec.relative_scores)
 
     # ------------------------------------------------------------------------------------------------ parts
     def encode(self, batch: Batch) -> Context:
@@ -120,15 +123,29 @@ class FiMModel(nn.Module):
             lane_poses(batch.lane_features),
         )
 
-    def anchors(self, batch: Batch, reasoning: Reasoning | None) -> torch.Tensor | None:
-        """``[B, L, Tf, 2]`` (``"grt"``) or ``[B, 1, Tf, 2]`` (``"cv"``) proposal anchors, None for ``"none"``."""
+    def anchors(
+        self, batch: Batch, reasoning: Reasoning | None, paths: torch.Tensor | None = None
+    ) -> torch.Tensor | None:
+        """The proposal anchors of ``decoder.anchor`` (see :mod:`fim_predictor.model.anchors`).
+
+        ``[B, L, Tf, 2]`` for ``"grt"`` and ``"blend"``, ``[B, 1, Tf, 2]`` for ``"cv"``, None for ``"none"``;
+        ``paths`` are the :meth:`grt_paths` when the caller has them.
+        """
         kind = self.config.proposal_anchor
+        if kind == "none":
+            return None
         if kind == "cv":
             return cv_anchor(batch)[:, None]  # [B, 1, Tf, 2]
+        grt = self.grt_paths(batch, reasoning) if paths is None else paths  # [B, L, Tf, 2]
         if kind == "grt":
-            assert reasoning is not None and reasoning.positions is not None
-            return grt_anchor(reasoning.positions, step_speed(batch), future_steps=self.config.future_steps)
-        return None
+            return grt
+        cv = cv_anchor(batch)[:, None].to(grt.dtype)  # [B, 1, Tf, 2]
+        return cv + torch.sigmoid(self.anchor_mix) * (grt - cv)  # [B, L, Tf, 2]
+
+    def grt_paths(self, batch: Batch, reasoning: Reasoning | None) -> torch.Tensor:
+        """``[B, L, Tf, 2]`` each GRT driven from the target's current speed to its last cell (no gradient)."""
+        assert reasoning is not None and reasoning.positions is not None
+        return grt_anchor(reasoning.positions, step_speed(batch), future_steps=self.config.future_steps)
 
     def _generator(self, generator: torch.Generator | None, device: torch.device) -> torch.Generator | None:
         if generator is not None or self.training:
@@ -174,8 +191,11 @@ class FiMModel(nn.Module):
             with record_function("fim/cross_attention_reasoner"):
                 reasoning = self.cross_attention(grid_tokens)
         with record_function("fim/proposal_decoder"):
-            anchor = self.anchors(batch, reasoning)  # [B, L or 1, Tf, 2] or None
-            proposals = self.proposal_decoder(context, reasoning, anchor=anchor)  # [B, L, Tf, 2], features [B, L, C]
+            path = None
+            if cfg.decoder.grt_query and reasoning is not None and reasoning.positions is not None:
+                path = self.grt_paths(batch, reasoning)  # [B, L, Tf, 2]
+            anchor = self.anchors(batch, reasoning, path)  # [B, L or 1, Tf, 2] or None
+            proposals = self.proposal_decoder(context, reasoning, anchor=anchor, path=path)  # [B, L, Tf, 2], [B, L, C]
         with record_function("fim/clustering"):
             all_props = proposals.trajectories  # [B, L, Tf, 2]
             if anchor is not None:  # the proposals are offsets from their anchors (decoder.anchor)

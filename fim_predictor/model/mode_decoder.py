@@ -30,19 +30,37 @@ class ModeOutput:
 
 
 class ScoreHead(nn.Module):
-    """Mode logits from mode features and the cluster-size prior: ``MLP([feature, size / L]) -> [B, K]``.
+    """Mode logits from mode features and the cluster sizes.
+
+    Plain (``relative=False``, checkpoints before ``decoder.relative_scores``): ``MLP([feature, size / L])``.
+
+    Relative: ``MLP([feature - mean_K feature, feature, size / L]) + w log(size / L)`` with a learned ``w``
+    (starting at 1). Mode features share a large common part (their spread across modes was 0.12 of a mean
+    magnitude of 1.06 in a quickstart run), which the MLP's LayerNorm keeps; logits then differed by 0.04 and the
+    probabilities stayed uniform (brier_6 0.694) while the modes were 4-5 m apart. The centred copy puts the
+    differences first; the size prior starts the probabilities at the share of GRTs in each cluster (the GRTs are
+    samples of the MaxEnt policy, so that share is its estimate of the mode's probability) instead of at uniform.
 
     Args:
         hidden: ``C``.
+        relative: Use the relative form.
     """
 
-    def __init__(self, hidden: int) -> None:
+    def __init__(self, hidden: int, relative: bool = False) -> None:
         super().__init__()
-        self.net = mlp(hidden + 1, hidden, 1)
+        self.relative = relative
+        self.net = mlp(2 * hidden + 1 if relative else hidden + 1, hidden, 1)
+        self.prior_weight = nn.Parameter(torch.ones(())) if relative else None
 
     def forward(self, features: torch.Tensor, size_fraction: torch.Tensor) -> torch.Tensor:
         """``[B, K, C]``, ``[B, K]`` -> ``[B, K]`` logits."""
-        return self.net(torch.cat([features, size_fraction[..., None].to(features.dtype)], dim=-1))[..., 0]
+        fraction = size_fraction[..., None].to(features.dtype)  # [B, K, 1]
+        if not self.relative:
+            return self.net(torch.cat([features, fraction], dim=-1))[..., 0]  # [B, K]
+        centred = features - features.mean(dim=1, keepdim=True)  # [B, K, C]
+        logits = self.net(torch.cat([centred, features, fraction], dim=-1))[..., 0]  # [B, K]
+        prior = torch.log(size_fraction.to(features.dtype).clamp(min=1e-3))  # [B, K] empty clusters stay finite
+        return logits + self.prior_weight * prior  # [B, K]
 
 
 class ModeDecoder(nn.Module):
@@ -91,7 +109,7 @@ class ModeDecoder(nn.Module):
         )
         self.stride = decoder.token_stride
         self.offset_head = mlp(hidden, hidden, 2 * self.stride)
-        self.score_head = ScoreHead(hidden)
+        self.score_head = ScoreHead(hidden, relative=decoder.relative_scores)
 
     def forward(self, queries: torch.Tensor, size_fraction: torch.Tensor) -> ModeOutput:
         """Decode modes.

@@ -92,6 +92,7 @@ class ProposalDecoder(nn.Module):
         has_positions: Whether the reasoning comes with positions (QIRL's GRTs).
         query_inputs: Add the target-token (and, with ``has_anchor``, the anchor) embeddings to the queries.
         has_anchor: Whether the caller passes anchors (``decoder.anchor`` is not ``"none"``).
+        has_path: Whether the caller passes each proposal's GRT as a timed path (``decoder.grt_query``).
     """
 
     def __init__(
@@ -105,6 +106,7 @@ class ProposalDecoder(nn.Module):
         has_positions: bool = False,
         query_inputs: bool = False,
         has_anchor: bool = False,
+        has_path: bool = False,
     ) -> None:
         super().__init__()
         self.future_steps = decoder.future_steps
@@ -128,10 +130,13 @@ class ProposalDecoder(nn.Module):
         self.head = mlp(hidden, 2 * hidden, 2 * decoder.future_steps)
         self.anchor_mlp = mlp(2 * ANCHOR_POINTS, hidden, hidden) if query_inputs and has_anchor else None
         self.target_mlp = mlp(hidden, hidden, hidden) if query_inputs else None
+        self.path_mlp = mlp(2 * ANCHOR_POINTS, hidden, hidden) if query_inputs and has_path else None
         steps = torch.linspace(0, decoder.future_steps - 1, ANCHOR_POINTS).round().long()  # [P]
         self.register_buffer("anchor_steps", steps, persistent=False)
 
-    def query_terms(self, context: Context, anchor: torch.Tensor | None) -> torch.Tensor | None:
+    def query_terms(
+        self, context: Context, anchor: torch.Tensor | None, path: torch.Tensor | None = None
+    ) -> torch.Tensor | None:
         """``[B, L or 1, C]`` what ``query_inputs`` adds to the queries, or None."""
         if self.target_mlp is None:
             return None
@@ -139,6 +144,9 @@ class ProposalDecoder(nn.Module):
         if anchor is not None and self.anchor_mlp is not None:
             points = anchor.index_select(2, self.anchor_steps) / ANCHOR_SCALE  # [B, L, P, 2]
             extra = extra + self.anchor_mlp(points.flatten(2).to(extra.dtype))  # [B, L, C]
+        if path is not None and self.path_mlp is not None:
+            points = path.index_select(2, self.anchor_steps) / ANCHOR_SCALE  # [B, L, P, 2]
+            extra = extra + self.path_mlp(points.flatten(2).to(extra.dtype))  # [B, L, C]
         return extra
 
     def embed(self, reasoning: Reasoning) -> torch.Tensor:
@@ -238,7 +246,12 @@ class ProposalDecoder(nn.Module):
         return max(1, CHUNK_FLOATS // max(1, tokens_per_scene * 2 * tensor.shape[-1]))
 
     def forward(
-        self, context: Context, reasoning: Reasoning | None, *, anchor: torch.Tensor | None = None
+        self,
+        context: Context,
+        reasoning: Reasoning | None,
+        *,
+        anchor: torch.Tensor | None = None,
+        path: torch.Tensor | None = None,
     ) -> Proposals:
         """Regress proposals (offsets from ``anchor`` when the caller adds one).
 
@@ -246,12 +259,13 @@ class ProposalDecoder(nn.Module):
             context: Encoded scene.
             reasoning: Reasoning tokens ``[B, L, S, C]`` (+ positions), or None (``reasoner="none"``).
             anchor: ``[B, L or 1, Tf, 2]`` the anchors the proposals are residuals of, read by the query inputs.
+            path: ``[B, L, Tf, 2]`` each proposal's GRT as a timed path (``decoder.grt_query``), or None.
 
         Returns:
             :class:`Proposals` with ``L`` trajectories.
         """
         b = context.tokens.shape[0]
-        extra = self.query_terms(context, anchor)  # [B, L or 1, C] or None
+        extra = self.query_terms(context, anchor, path)  # [B, L or 1, C] or None
         grid = reasoning is not None and reasoning.grid_tokens is not None and reasoning.index is not None
         if self.has_reasoning and self.dedup_read and grid and self.position_mlp is not None:
             query = self.decode_deduplicated(context, reasoning, extra)  # [B, L, C]

@@ -7,13 +7,18 @@ field to override, nested like the dataclasses (``model.grid.height``, ``model.d
 section accepts exactly the keys of :data:`DEFAULTS`; an unknown key is an error listing the valid ones.
 
 Override values are parsed with YAML semantics: ``--set train.epochs=3 log.tensorboard=false
-optim.lr=3e-4 data.highway.env_ids=[highway-v0]``.
+optim.lr=3e-4 data.highway.env_ids=[highway-v0]``. Only plain YAML is read (a ``!!python/...`` tag is an error).
+
+Every float setting must be finite, and each numeric setting lies in its range of :data:`_RANGES` (e.g.
+``optim.min_lr_ratio`` in ``[0, 1]``, ``train.val_batch_size >= 1``); a value outside is an error naming the key
+and the range.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +65,7 @@ DEFAULTS: dict[str, Any] = {
         "piecewise_epochs": [0.0, 1.0, 8.0, 10.0],  # SIMPL-style knots (fractional epochs allowed) ...
         "piecewise_factors": [0.1, 1.0, 1.0, 0.1],  # ... and the lr factor at each knot, linear in between
         "grad_clip": 5.0,  # max global grad norm; 0 = off
+        "ema_decay": 0.0,  # validate and ship a moving average of the weights (training/ema.py); 0 = off
     },
     "train": {
         "epochs": 10,
@@ -83,14 +89,67 @@ DEFAULTS: dict[str, Any] = {
     "log": {"tensorboard": True, "csv": True, "progress": True, "every": 1},
 }
 
-_NULLABLE_ANY = {"data.train", "data.val", "data.highway.cache", "train.max_steps", "train.val_batch_size"}
+_NULLABLE_ANY = {"data.train", "data.val", "data.highway.cache"}
 _NULLABLE_STR = {"train.init_from"}
-_NULLABLE_INT = {"train.eval_every", "train.threads"}
+_NULLABLE_INT = {"train.eval_every", "train.threads", "train.max_steps", "train.val_batch_size"}
 _CHOICES = {
     "data.source": ("highway", "shards"),
     "optim.schedule": ("cosine", "piecewise", "constant"),
     "train.best_mode": ("min", "max"),
     "train.nan_policy": ("error", "skip"),
+}
+
+
+@dataclass(frozen=True)
+class _Range:
+    """The values ``low <= v <= high`` (``<`` on an open side); ``high=None``: no upper bound."""
+
+    low: float
+    high: float | None = None
+    open_low: bool = False
+    open_high: bool = False
+
+    def holds(self, value: float) -> bool:
+        above = value > self.low if self.open_low else value >= self.low
+        below = self.high is None or (value < self.high if self.open_high else value <= self.high)
+        return above and below
+
+    def describe(self) -> str:
+        if self.high is None:
+            return f"{'>' if self.open_low else '>='} {self.low:g}"
+        return f"in {'(' if self.open_low else '['}{self.low:g}, {self.high:g}{')' if self.open_high else ']'}"
+
+
+# The range of every numeric setting (lists: of each element; null, where allowed, is not checked). Counts of steps,
+# samples and workers start at 1 where 0 would silently do nothing (log.every=0 divided by zero, a negative
+# train.val_batch_size validated nothing); optimiser values where NaN or a negative value would not be caught
+# later (grad_clip=NaN turned clipping off, min_lr_ratio=NaN gave lr=NaN).
+_RANGES: dict[str, _Range] = {
+    "data.cache_shards": _Range(1),
+    "data.highway.seed": _Range(0),
+    "data.highway.episode_seconds": _Range(0, open_low=True),
+    "data.highway.workers": _Range(1),
+    "optim.lr": _Range(0, open_low=True),
+    "optim.weight_decay": _Range(0),
+    "optim.betas": _Range(0, 1, open_high=True),
+    "optim.warmup_steps": _Range(0),
+    "optim.min_lr_ratio": _Range(0, 1),
+    "optim.piecewise_epochs": _Range(0),
+    "optim.piecewise_factors": _Range(0),
+    "optim.grad_clip": _Range(0),
+    "optim.ema_decay": _Range(0, 1, open_high=True),  # 0 = off
+    "train.epochs": _Range(0),
+    "train.max_steps": _Range(1),
+    "train.batch_size": _Range(1),
+    "train.val_batch_size": _Range(1),
+    "train.eval_every": _Range(1),
+    "train.checkpoint_every": _Range(1),
+    "train.metrics_k": _Range(1),
+    "train.seed": _Range(0),
+    "train.num_workers": _Range(0),
+    "train.max_skipped": _Range(0),
+    "train.threads": _Range(1),
+    "log.every": _Range(1),
 }
 
 
@@ -125,8 +184,12 @@ def load_config(path: str | Path | None, overrides: list[str] | None = None) -> 
         if not p.is_file():
             raise ConfigError(f"config file {p} does not exist")
         try:
-            data = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as error:
+            data = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+        except UnicodeDecodeError as error:
+            raise ConfigError(f"config file {p} is not UTF-8 text ({error})") from error
+        except OSError as error:
+            raise ConfigError(f"config file {p} cannot be read ({error})") from error
+        except (yaml.YAMLError, RecursionError) as error:
             raise ConfigError(f"config file {p} is not valid YAML: {error}") from error
         if not isinstance(data, dict):
             raise ConfigError(f"config file {p} must hold a mapping, got {type(data).__name__}")
@@ -144,7 +207,11 @@ def apply_overrides(config: dict[str, Any], overrides: list[str]) -> dict[str, A
         parts = key.strip().split(".")
         if not all(parts):
             raise ConfigError(f"override {item!r}: bad key {key!r}")
-        nested: Any = parse_value(text)
+        try:
+            nested: Any = parse_value(text)
+        except (yaml.YAMLError, RecursionError) as error:
+            first = str(error).splitlines()[0] if str(error) else type(error).__name__
+            raise ConfigError(f"override {item!r}: the value is not plain YAML ({first})") from error
         for part in reversed(parts):
             nested = {part: nested}
         _merge(config, nested, "")
@@ -179,20 +246,14 @@ def resolve(config: dict[str, Any]) -> dict[str, Any]:
         section, key = name.split(".")
         if config[section][key] not in choices:
             raise ConfigError(f"{name} must be one of {choices}, got {config[section][key]!r}")
+    _check_ranges(config)
     t, o = config["train"], config["optim"]
     if t["epochs"] < 1 and t["max_steps"] is None:
         raise ConfigError("train.epochs must be >= 1 (or set train.max_steps)")
-    for key in ("batch_size", "checkpoint_every"):
-        if t[key] < 1:
-            raise ConfigError(f"train.{key} must be >= 1, got {t[key]}")
-    if t["max_steps"] is not None and (not isinstance(t["max_steps"], int) or t["max_steps"] < 1):
-        raise ConfigError(f"train.max_steps must be a positive integer or null, got {t['max_steps']!r}")
     if len(o["piecewise_epochs"]) != len(o["piecewise_factors"]) or len(o["piecewise_epochs"]) < 2:
         raise ConfigError("optim.piecewise_epochs and optim.piecewise_factors need the same length (>= 2)")
     if sorted(o["piecewise_epochs"]) != list(o["piecewise_epochs"]):
         raise ConfigError("optim.piecewise_epochs must be increasing")
-    if not (o["lr"] > 0 and math.isfinite(o["lr"])):
-        raise ConfigError(f"optim.lr must be > 0, got {o['lr']}")
     model = model_config(config)
     config["model"] = {"preset": config["model"].get("preset", "highway"), **config_to_dict(model)}
     if config["data"]["source"] == "shards":
@@ -200,6 +261,18 @@ def resolve(config: dict[str, Any]) -> dict[str, Any]:
             if not config["data"][split]:
                 raise ConfigError(f"data.source=shards needs data.{split} (a folder built by fim_predictor.data)")
     return config
+
+
+def _check_ranges(config: dict[str, Any]) -> None:
+    for name, allowed in _RANGES.items():
+        value: Any = config
+        for part in name.split("."):
+            value = value[part]
+        for item in value if isinstance(value, list) else [value]:
+            if item is not None and not allowed.holds(item):
+                what = f"every value of {name}" if isinstance(value, list) else name
+                null = " (or null)" if name in _NULLABLE_INT else ""
+                raise ConfigError(f"{what} must be {allowed.describe()}{null}, got {value!r}")
 
 
 def _check(config: dict[str, Any], defaults: dict[str, Any], prefix: str) -> None:
@@ -230,6 +303,8 @@ def _coerce(name: str, value: Any, default: Any) -> Any:
     if isinstance(default, float):
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{name} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{name} must be a finite number, got {value!r}")
         return float(value)
     if isinstance(default, int) or name in _NULLABLE_INT:
         if isinstance(value, float) and value.is_integer():

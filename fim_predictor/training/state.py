@@ -152,7 +152,7 @@ def init_from_checkpoint(model: nn.Module, path: str | os.PathLike[str]) -> Init
             f"train.init_from: {file} is not a usable FiM checkpoint (expected a file written by "
             f"fim_predictor.checkpoint.save_checkpoint, e.g. a run's best.pt): {error}"
         ) from error
-    source = checkpoint.model_state
+    source = checkpoint.weights  # the moving average when the run kept one
     if not isinstance(source, dict) or not source:
         raise CheckpointError(f"train.init_from: {file} holds no model weights (model_state is empty)")
     target = model.state_dict()

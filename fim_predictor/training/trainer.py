@@ -40,9 +40,11 @@ from tqdm import tqdm
 from fim_predictor.checkpoint import Checkpoint, CheckpointError, config_diff, load_checkpoint, save_checkpoint
 from fim_predictor.metrics import ArgoverseAccumulator, mode_diversity
 from fim_predictor.model.fim import FiMModel
+from fim_predictor.submissions._io import atomic_write
 from fim_predictor.training import distributed as dist_utils
 from fim_predictor.training.config import ConfigError, dump, model_config
 from fim_predictor.training.data import EpochBatches, build_loader, prepare_splits, val_batches
+from fim_predictor.training.ema import WeightAverage
 from fim_predictor.training.evaluation import validate
 from fim_predictor.training.logs import RunLogger
 from fim_predictor.training.schedule import lr_factor
@@ -171,7 +173,7 @@ class _Run:
         progress = cfg["log"]["progress"] and info.is_main
         if info.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
-            (self.out / "config.yaml").write_text(dump(cfg))
+            _write_text(self.out / "config.yaml", dump(cfg))
             self.splits = prepare_splits(cfg["data"], self.model_config, self.out, is_main=True, progress=progress)
         dist_utils.barrier()
         if not info.is_main:
@@ -198,10 +200,12 @@ class _Run:
             self.init_report = init_from_checkpoint(self.model, t["init_from"])
             if info.is_main:
                 print(self.init_report.summary(), file=sys.stderr)
-                (self.out / "init_from.json").write_text(json.dumps(self.init_report.as_dict(), indent=1))
+                _write_text(self.out / "init_from.json", json.dumps(self.init_report.as_dict(), indent=1))
         elif t["init_from"] and info.is_main:
             print(f"train.init_from={t['init_from']} ignored: resuming from {self.resume_path}", file=sys.stderr)
         self.optimizer = _optimizer(self.model, cfg["optim"])
+        decay = cfg["optim"]["ema_decay"]
+        self.ema = WeightAverage(self.model, decay) if decay > 0 else None
         factor = lr_factor(cfg["optim"], total_steps=self.total_steps, steps_per_epoch=per_epoch)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, factor)
         self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
@@ -223,6 +227,13 @@ class _Run:
 
     def _restore(self, ck: Checkpoint) -> None:
         self.model.load_state_dict(ck.model_state)
+        if self.ema is not None:
+            if ck.ema_state is None:
+                raise CheckpointError(
+                    f"cannot resume {self.resume_path}: optim.ema_decay={self.ema.decay} but the checkpoint holds no "
+                    "weight average (it was trained without one)"
+                )
+            self.ema.load_state_dict(ck.ema_state)
         if ck.optimizer_state is not None:
             self.optimizer.load_state_dict(ck.optimizer_state)
         if ck.scheduler_state is not None:
@@ -267,13 +278,18 @@ class _Run:
             },
             train_config=self.config,
             metrics=self.metrics or None,
+            ema_state=None if self.ema is None else self.ema.state_dict(),
         )
         save_checkpoint(self.out / name, ck)
 
     # ------------------------------------------------------------------------------------------ validation
     def _validate(self) -> None:
         loader = build_loader(self.splits.val, self.val, num_workers=self.config["train"]["num_workers"])
-        self.metrics = validate(self.model, loader, self.device, self.ks)
+        if self.ema is None:
+            self.metrics = validate(self.model, loader, self.device, self.ks)
+        else:  # the averaged weights are the model this run validates, keeps as best and ships
+            with self.ema.applied(self.model):
+                self.metrics = validate(self.model, loader, self.device, self.ks)
         self.logger.validation(self.step, self.epoch, self.metrics)
         t = self.config["train"]
         value = self.metrics[t["best_metric"]]
@@ -309,6 +325,8 @@ class _Run:
         if not math.isfinite(float(norm)):
             return self._non_finite(f"gradient norm is {float(norm)}", values)
         self.optimizer.step()
+        if self.ema is not None:
+            self.ema.update(self.model)
         # mode diversity of this rank's batch (top max(metrics_k) modes), to see a collapse while it happens
         div = mode_diversity(
             out.trajectories.detach(), out.probabilities.detach(), batch.future, batch.future_mask, k=max(self.ks)
@@ -396,8 +414,13 @@ class _Run:
             init_from=None if self.init_report is None else _init_summary(self.init_report),
         )
         if self.info.is_main:
-            (self.out / "summary.json").write_text(json.dumps(result.__dict__, indent=1))
+            _write_text(self.out / "summary.json", json.dumps(result.__dict__, indent=1))
         return result
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Write a run file atomically (a crash or a full disk leaves the old file or none, never half of one)."""
+    atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
 def _init_summary(report: InitReport) -> dict[str, Any]:
