@@ -35,6 +35,7 @@ from fim_env.scenes.scene import Scene
 
 __all__ = [
     "FEATURE_NAMES",
+    "MAX_REWARD",
     "FeatureReward",
     "GridFrame",
     "lane_features",
@@ -44,6 +45,10 @@ __all__ = [
 
 FEATURE_NAMES: tuple[str, ...] = ("lane", "offroad", "heading", "progress", "occupancy")
 """Channel order of :meth:`FeatureReward.features`."""
+
+MAX_REWARD = float(np.finfo(np.float32).max)
+"""Largest magnitude of a reward (map value or feature weight): rewards are float32, and a larger finite value
+(``1e39``) would turn into ``inf`` there."""
 
 _CHUNK = 1 << 21  # cells x segments per vectorised block (~16 MB of float64 per temporary)
 
@@ -274,6 +279,11 @@ class FeatureReward:
         for name in (*FEATURE_NAMES, "sigma", "lane_half_width"):
             if not np.isfinite(getattr(self, name)):
                 raise ValueError(f"FeatureReward.{name} must be finite, got {getattr(self, name)!r}")
+        for name in FEATURE_NAMES:
+            if abs(getattr(self, name)) > MAX_REWARD:
+                raise ValueError(
+                    f"FeatureReward.{name} must fit float32 (|w| <= {MAX_REWARD:.3g}), got {getattr(self, name)!r}"
+                )
         if not self.sigma > 0 or not self.lane_half_width > 0:
             raise ValueError("FeatureReward.sigma and lane_half_width must be > 0")
 

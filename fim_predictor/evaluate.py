@@ -9,6 +9,10 @@ a run is reproducible for a given batch size and device), and the constant-veloc
 - calibration (ECE/MCE of the top mode's probability against "it is the best mode");
 - nuScenes metrics at k = 1, 5, 10 when the split holds nuScenes samples, or with ``--nuscenes``.
 
+Samples that are not finite or hold absurd values (:func:`fim_predictor.data.builder.sample_problem`; a
+dataset built before the builder checked them may hold some) are left out and counted by reason; the report
+names the shard and position of each (``skipped``, ``skipped_examples``).
+
 The off-road rate is not computed: built samples carry lane centerlines but no drivable-area polygons (the JSON
 says so under ``offroad``). The tables are printed as markdown and, with ``--out``, written as JSON (atomically).
 
@@ -25,6 +29,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -33,11 +38,11 @@ from tqdm import tqdm
 
 from fim_env.errors import FiMDataError
 from fim_predictor.baselines import constant_velocity
-from fim_predictor.data.dataset import ShardDataset
+from fim_predictor.data.builder import sample_problem
+from fim_predictor.data.dataset import Batch, ShardDataset, collate_samples
 from fim_predictor.inference import (
     Predictions,
     check_data_compatible,
-    iterate_batches,
     load_predictor,
     resolve_device,
     rollout_generator,
@@ -46,7 +51,7 @@ from fim_predictor.inference import (
 from fim_predictor.metrics import ArgoverseAccumulator, CalibrationAccumulator, NuScenesAccumulator, format_table
 from fim_predictor.model.fim import FiMModel
 from fim_predictor.submissions import FORMATS
-from fim_predictor.submissions._io import atomic_write_json
+from fim_predictor.submissions._io import atomic_write_json, check_output_file
 
 __all__ = ["MODEL_ROW", "BASELINE_ROW", "evaluate_model", "main", "make_parser", "open_split", "write_submission"]
 
@@ -54,6 +59,7 @@ MODEL_ROW = "FiM"
 BASELINE_ROW = "constant velocity"
 NUSCENES_KS = (1, 5, 10)
 OFFROAD_NOTE = "not computed: built samples carry no drivable-area polygons"
+_SKIP_EXAMPLES = 10  # unusable samples named in the report (all are counted)
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -159,22 +165,28 @@ def evaluate_model(
         progress: Show a progress bar.
 
     Returns:
-        ``(report, predictions)``: the report holds ``samples``, ``k``, ``model_modes``, per row the metric
-        groups, ``offroad`` and the markdown ``table``; predictions are the model's, in dataset order.
+        ``(report, predictions)``: the report holds ``samples`` (evaluated), ``skipped`` (unusable samples left
+        out, by reason) and ``skipped_examples`` (where the first ones are stored), ``k``, ``model_modes``, per
+        row the metric groups, ``offroad`` and the markdown ``table``; predictions are the model's, in dataset
+        order.
 
     Raises:
-        ValueError: For an empty dataset or a batch the model rejects.
+        ValueError: For an empty dataset, one without a usable sample, or a batch the model rejects.
+        FiMDataError: For a shard that cannot be read.
     """
     n = len(dataset) if limit is None else min(limit, len(dataset))  # type: ignore[arg-type]
     if n <= 0:
         raise ValueError("no samples to evaluate")
-    subset = dataset if n == len(dataset) else torch.utils.data.Subset(dataset, range(n))  # type: ignore[arg-type]
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1, got {batch_size}")
     model.eval()
     generator = rollout_generator(model, seed)
     rows: dict[str, _Scores] | None = None
     parts: list[Predictions] = []
+    skipped: Counter[str] = Counter()
+    examples: list[str] = []
     batches = tqdm(
-        iterate_batches(subset, batch_size),
+        _usable_batches(dataset, n, batch_size, skipped, examples),
         total=-(-n // batch_size),
         desc="evaluate",
         unit="batch",
@@ -191,7 +203,8 @@ def evaluate_model(
         cv_traj, cv_prob = constant_velocity(batch, num_modes=cv_modes)
         rows[BASELINE_ROW].update(cv_traj, cv_prob, future, mask)
         parts.append(Predictions.from_batch(batch, out.trajectories, out.probabilities))
-    assert rows is not None
+    if rows is None:
+        raise ValueError(f"none of the {n} samples is usable (skipped: {dict(skipped)}; first: {examples[0]})")
     table = format_table({name: r.row() for name, r in rows.items()})
     nus = rows[MODEL_ROW].nuscenes is not None
     if nus:
@@ -199,7 +212,9 @@ def evaluate_model(
             {name: r.nuscenes.compute() for name, r in rows.items() if r.nuscenes is not None}
         )
     report: dict[str, Any] = {
-        "samples": n,
+        "samples": n - sum(skipped.values()),
+        "skipped": dict(sorted(skipped.items())),
+        "skipped_examples": examples,
         "k": k,
         "model_modes": model.config.decoder.num_modes,
         "baseline_modes": cv_modes,
@@ -212,6 +227,34 @@ def evaluate_model(
         "table": table,
     }
     return report, Predictions.concat(parts)
+
+
+def _usable_batches(
+    dataset: torch.utils.data.Dataset, n: int, batch_size: int, skipped: Counter[str], examples: list[str]
+) -> Iterator[Batch]:
+    """Batches of consecutive samples among the first ``n``, leaving out unusable ones.
+
+    Each one left out is counted in ``skipped`` by reason, and the first :data:`_SKIP_EXAMPLES` are described in
+    ``examples`` by where they are stored. Without unusable samples the batches are those of
+    :func:`fim_predictor.inference.iterate_batches`.
+    """
+    locate = getattr(dataset, "locate", None)
+    chunk = []
+    for i in range(n):
+        sample = dataset[i]
+        problem = sample_problem(sample)
+        if problem is not None:
+            skipped[problem] += 1
+            if len(examples) < _SKIP_EXAMPLES:
+                where = locate(i) if locate is not None else f"sample {i}"
+                examples.append(f"{where} (scenario {sample.scenario_id}, track {sample.track_id}): {problem}")
+            continue
+        chunk.append(sample)
+        if len(chunk) == batch_size:
+            yield collate_samples(chunk)
+            chunk = []
+    if chunk:
+        yield collate_samples(chunk)
 
 
 def write_submission(fmt: str, path: str | Path, predictions: Predictions) -> Path:
@@ -252,7 +295,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--submission needs --submission-out FILE")
     if args.k < 1 or args.batch_size < 1 or args.cv_modes < 1:
         parser.error("--k, --batch-size and --cv-modes must be >= 1")
+    if args.limit is not None and args.limit < 1:
+        parser.error(f"--limit must be >= 1, got {args.limit}")
     try:
+        for option, value in (("--out", args.out), ("--submission-out", args.submission_out)):
+            if value:  # before the model runs, not after
+                check_output_file(value, option)
         device = resolve_device(args.device)
         dataset = open_split(args.data, args.split)
         model, path = load_predictor(args.checkpoint, device)
@@ -272,13 +320,18 @@ def main(argv: list[str] | None = None) -> int:
             progress=not args.no_progress,
         )
         report.update(checkpoint=str(path), data=str(dataset.root), split=args.split, device=str(device))
+        if report["skipped"]:
+            total = sum(report["skipped"].values())
+            print(f"note: {total} unusable samples left out ({report['skipped']}):", file=sys.stderr)
+            for example in report["skipped_examples"]:
+                print(f"  {example}", file=sys.stderr)
         print(report["table"])
         if args.out:
             print(f"metrics written to {atomic_write_json(args.out, report)}")
         if args.submission:
             written = write_submission(args.submission, args.submission_out, predictions)
             print(f"{args.submission} submission ({len(predictions.track_id)} predictions) written to {written}")
-    except (FileNotFoundError, CheckpointError, FiMDataError, ValueError, RuntimeError) as error:
+    except (OSError, CheckpointError, FiMDataError, ValueError, RuntimeError) as error:
         print(f"fim evaluate: error: {error}", file=sys.stderr)
         return 1
     return 0

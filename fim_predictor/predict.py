@@ -1,8 +1,16 @@
 """``python -m fim_predictor.predict`` / ``fim predict``: a checkpoint and one scene file -> predictions JSON + PNG.
 
-Scene files (by suffix): Argoverse 2 ``scenario_*.parquet`` (``--map`` the ``log_map_archive_*.json``; default:
-the one next to it), ScenarioNet ``*.pkl``, a scene saved with ``fim_env.scenes.save_scene_npz`` (``.npz``) and
-Argoverse 1 ``*.csv`` (``--map`` the folder of AV1 vector maps; a scene without lanes cannot be predicted).
+Scene files are read by :func:`fim_env.scenes.loader.load_scene`, which picks the reader by suffix (and, for
+``.csv``, by header): Argoverse 2 ``scenario_*.parquet`` (``--map`` the ``log_map_archive_*.json``; default: the
+one next to it), ScenarioNet ``*.pkl``, a scene saved with ``fim_env.scenes.save_scene_npz`` (``.npz``),
+Argoverse 1 ``*.csv`` (``--map`` the folder of AV1 vector maps), INTERACTION track ``*.csv`` (``--map`` the
+Lanelet2 ``.osm``; default: found by the dataset layout), Waymo Open Motion TFRecords (``*.tfrecord``,
+``*.tfrecord-NNNNN-of-NNNNN``) and CommonRoad ``*.xml``. A scene without lanes cannot be predicted.
+
+Files of several scenes. A Waymo TFRecord holds several scenarios and an INTERACTION recording is cut into
+windows (:func:`fim_env.scenes.loader.load_scenes`); ``--scene-index N`` picks one (default 0; the JSON's
+``scene_index``), and the default output names then carry ``.sceneN`` (a Waymo shard keeps its whole name:
+``x.tfrecord-00000-of-00010.scene3.prediction.json``). Other files hold one scene, index 0.
 
 Time. The model predicts at the rate of its ``data_preset`` (highway / av2: 10 Hz, nuscenes: 2 Hz). A scene at a
 whole multiple of that rate is subsampled around its current step; any other mismatch is an error. A nuScenes
@@ -29,7 +37,7 @@ import torch
 
 from fim_env.errors import FiMDataError
 from fim_env.grid import GridSpec
-from fim_env.scenes.loader import SUFFIXES
+from fim_env.scenes.loader import SUFFIXES, is_interaction_csv, load_scene, scene_suffix, select_scene
 from fim_env.scenes.scene import Scene
 from fim_predictor.data.dataset import collate_samples
 from fim_predictor.inference import (
@@ -41,9 +49,18 @@ from fim_predictor.inference import (
     to_world_batch,
 )
 from fim_predictor.model.fim import FiMModel
-from fim_predictor.submissions._io import atomic_write_json
+from fim_predictor.submissions._io import atomic_write_json, check_output_file
 
-__all__ = ["PRESET_RATES", "ScenePrediction", "load_prediction_scene", "main", "make_parser", "predict_scene"]
+__all__ = [
+    "PRESET_RATES",
+    "ScenePrediction",
+    "load_prediction_scene",
+    "main",
+    "make_parser",
+    "predict_scene",
+    "prepare_scene",
+    "read_scene_file",
+]
 
 PRESET_RATES: dict[str, float] = {"highway": 10.0, "av2": 10.0, "nuscenes": 2.0}
 """Steps per second of the data each model preset is trained on."""
@@ -115,7 +132,16 @@ def make_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("scene", help=f"scene file: {', '.join(f'{k} ({v})' for k, v in SUFFIXES.items())}")
     p.add_argument("--checkpoint", default="default", help="checkpoint file, or 'default' for the shipped model")
-    p.add_argument("--map", help="AV2: the log_map_archive JSON (default: next to the parquet); AV1: the map folder")
+    p.add_argument(
+        "--map",
+        help="AV2: the log_map_archive JSON (default: next to the parquet); AV1: the map folder; "
+        "INTERACTION: the Lanelet2 .osm (default: found by the dataset layout)",
+    )
+    p.add_argument(
+        "--scene-index",
+        type=int,
+        help="Waymo TFRecord / INTERACTION recording: which of the file's scenarios / windows (default 0)",
+    )
     p.add_argument("--target", help="track id of the agent to predict (default: the scene's focal agent)")
     p.add_argument("--window", type=int, help="nuScenes: the keyframe window to predict at (default: the middle)")
     p.add_argument("--out-json", help="write the predictions here (default: <scene stem>.prediction.json)")
@@ -126,42 +152,80 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
-def load_prediction_scene(
-    path: str | Path, rate: float | None, *, map_file: str | None = None, window: int | None = None
-) -> Scene:
-    """Read a scene file and bring it to the model's rate (see the module docstring).
+def read_scene_file(path: str | Path, *, map_file: str | None = None, scene_index: int = 0) -> Scene:
+    """Read scene ``scene_index`` of a scene file as it is stored (no windowing or subsampling).
 
     Args:
-        path: The scene file.
-        rate: Steps per second the model expects (None: keep the scene's).
-        map_file: AV2 map JSON or AV1 map folder.
-        window: nuScenes keyframe window.
+        path: The scene file (any suffix of :data:`fim_env.scenes.loader.SUFFIXES`, Waymo shard names included).
+        scene_index: Which scene of a multi-scene file (Waymo TFRecord, INTERACTION recording).
+        map_file: AV2 map JSON, AV1 map folder or INTERACTION Lanelet2 ``.osm`` (None: the reader's default).
 
     Raises:
-        FiMDataError: For an unsupported suffix or an unreadable file.
-        ValueError: For a window out of range, ``--window`` on a non-nuScenes scene, or a rate mismatch.
+        FiMDataError: For an unsupported suffix, an unreadable file, or a ``scene_index`` the file does not
+            have (field ``--scene-index``, saying how many scenes the file holds).
+        FileNotFoundError: If the file does not exist.
+        ValueError: For ``--map`` with a format that takes none.
     """
     p = Path(path)
-    suffix = p.suffix.lower()
+    suffix = scene_suffix(p)
     if suffix not in SUFFIXES:
         choices = ", ".join(f"{k} ({v})" for k, v in SUFFIXES.items())
         raise FiMDataError(p, "suffix", f"one of {choices}", suffix or "none")
     if not p.is_file():
         raise FileNotFoundError(f"scene file {p} does not exist")
     if map_file is not None and suffix not in (".parquet", ".csv"):
-        raise ValueError(f"--map applies to AV2 (.parquet) and AV1 (.csv) scenes, not {suffix}")
-    if suffix == ".parquet":
-        from fim_env.scenes import load_av2
+        raise ValueError(f"--map applies to AV2 (.parquet), AV1 and INTERACTION (.csv) scenes, not {suffix}")
+    try:
+        if map_file is None:
+            return load_scene(p, index=scene_index)
+        if suffix == ".parquet":
+            from fim_env.scenes import load_av2
 
-        scene = load_av2(p, map_json=map_file)
-    elif suffix == ".csv":
+            return select_scene(p, [load_av2(p, map_json=map_file)], scene_index)
+        if is_interaction_csv(p):
+            from fim_env.scenes.interaction import load_interaction
+
+            return select_scene(p, load_interaction(p, map_osm=map_file), scene_index, what="window")
         from fim_env.scenes import load_av1
 
-        scene = load_av1(p, map_dir=map_file)
-    else:
-        from fim_env.scenes import load_scene
+        return select_scene(p, [load_av1(p, map_dir=map_file)], scene_index)
+    except FiMDataError as error:
+        if error.field != "index" or error.file != str(p):
+            raise
+        raise FiMDataError(p, "--scene-index", error.expected, error.found) from None
 
-        scene = load_scene(p)
+
+def load_prediction_scene(
+    path: str | Path,
+    rate: float | None,
+    *,
+    map_file: str | None = None,
+    window: int | None = None,
+    scene_index: int = 0,
+) -> Scene:
+    """Read a scene file and bring it to the model's rate (see the module docstring).
+
+    Args:
+        path: The scene file.
+        rate: Steps per second the model expects (None: keep the scene's).
+        map_file: AV2 map JSON, AV1 map folder or INTERACTION Lanelet2 ``.osm``.
+        window: nuScenes keyframe window.
+        scene_index: Which scene of a multi-scene file (see :func:`read_scene_file`).
+
+    Raises:
+        FiMDataError: For an unsupported suffix, an unreadable file or a ``scene_index`` out of range.
+        ValueError: For a window out of range, ``--window`` on a non-nuScenes scene, or a rate mismatch.
+    """
+    scene = read_scene_file(path, map_file=map_file, scene_index=scene_index)
+    return prepare_scene(scene, rate, window=window)
+
+
+def prepare_scene(scene: Scene, rate: float | None, *, window: int | None = None) -> Scene:
+    """Bring a scene read by :func:`read_scene_file` to the model's rate (nuScenes: its keyframe window).
+
+    Raises:
+        ValueError: For a window out of range, ``window`` on a non-nuScenes scene, or a rate mismatch.
+    """
     if scene.source == "scenarionet/nuscenes" and scene.metadata.get("window") is None:
         return _nuscenes_window(scene, rate, window)
     if window is not None:
@@ -252,6 +316,11 @@ def predict_scene(model: FiMModel, scene: Scene, target: int, *, seed: int | Non
     )
 
 
+def _output_stem(scene_path: Path) -> Path:
+    """``scene_path`` without its suffix; a Waymo shard name (``x.tfrecord-00000-of-00010``) is kept whole."""
+    return scene_path.with_suffix("") if scene_path.suffix.lower() == scene_suffix(scene_path) else scene_path
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit status (0 ok, 2 bad arguments, 1 any other error)."""
     from fim_predictor.checkpoint import CheckpointError
@@ -259,18 +328,18 @@ def main(argv: list[str] | None = None) -> int:
 
     args = make_parser().parse_args(argv)
     scene_path = Path(args.scene)
+    index = 0 if args.scene_index is None else args.scene_index
+    stem = f"{_output_stem(scene_path)}{'' if args.scene_index is None else f'.scene{index}'}"
     try:
-        if scene_path.suffix.lower() not in SUFFIXES:  # before the (slow) model load
-            load_prediction_scene(scene_path, None)
+        out_json = check_output_file(args.out_json or f"{stem}.prediction.json", "--out-json")
+        out_png = check_output_file(args.out_png or f"{stem}.prediction.png", "--out-png")
+        stored = read_scene_file(scene_path, map_file=args.map, scene_index=index)  # before the (slow) model load
         model, ckpt = load_predictor(args.checkpoint, resolve_device(args.device))
-        rate = PRESET_RATES.get(model.config.data_preset)
-        scene = load_prediction_scene(scene_path, rate, map_file=args.map, window=args.window)
+        scene = prepare_scene(stored, PRESET_RATES.get(model.config.data_preset), window=args.window)
         target = _target_index(scene, args.target)
         pred = predict_scene(model, scene, target, seed=args.seed)
-        stem = scene_path.with_suffix("")
-        out_json = Path(args.out_json or f"{stem}.prediction.json")
-        out_png = Path(args.out_png or f"{stem}.prediction.png")
-        atomic_write_json(out_json, pred.to_json(scene_file=str(scene_path), checkpoint=str(ckpt)))
+        info = pred.to_json(scene_file=str(scene_path), scene_index=index, checkpoint=str(ckpt))
+        atomic_write_json(out_json, info)
         ax = plot_prediction(
             pred.scene,
             pred.target,
@@ -282,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
             num_grts=args.num_grts,
         )
         save_figure(ax.figure, out_png)
-    except (FileNotFoundError, CheckpointError, FiMDataError, ValueError, RuntimeError) as error:
+    except (OSError, CheckpointError, FiMDataError, ValueError, RuntimeError) as error:
         print(f"fim predict: error: {error}", file=sys.stderr)
         return 1
     probs = ", ".join(f"{p:.2f}" for p in pred.probabilities)

@@ -35,20 +35,21 @@ def main(argv: list[str] | None = None) -> int:
     """Train, evaluate, draw; returns the exit status (0 also when FiM does not beat the baseline)."""
     from fim_predictor.evaluate import BASELINE_ROW, MODEL_ROW, evaluate_model, open_split
     from fim_predictor.inference import load_predictor
-    from fim_predictor.submissions._io import atomic_write_json
+    from fim_predictor.submissions._io import atomic_write_json, check_output_file
     from fim_predictor.training import ConfigError, load_config, train
 
     args = make_parser().parse_args(argv)
     out = Path(args.out)
     try:
         config = load_config(args.config, [*args.set, f"out={out}"])
+        eval_json = check_output_file(out / "eval.json", "the evaluation report")  # before training, not after
         result = train(config, resume="auto" if (out / "last.pt").exists() else None)
         model, checkpoint = load_predictor(out / "best.pt")
         report, _ = evaluate_model(model, open_split(out / "data", "val"), progress=False)
-    except (ConfigError, FiMDataError, ValueError, FileNotFoundError) as error:
+        atomic_write_json(eval_json, report)
+    except (ConfigError, FiMDataError, ValueError, OSError) as error:
         print(f"fim quickstart: error: {error}", file=sys.stderr)
         return 1
-    atomic_write_json(out / "eval.json", report)
     print(
         f"\ntrained {result.step} steps in {result.seconds:.0f} s; {checkpoint} on {report['samples']} val samples:\n"
     )
@@ -57,9 +58,14 @@ def main(argv: list[str] | None = None) -> int:
     fim, cv = report["rows"][MODEL_ROW]["argoverse"][key], report["rows"][BASELINE_ROW]["argoverse"][key]
     verdict = "beats" if fim < cv else "does NOT beat"
     print(f"\nFiM {verdict} constant velocity on {key}: {fim:.3f} vs {cv:.3f}")
-    for path in draw_pictures(model, out / "pictures", args.pictures):
+    try:
+        pictures = draw_pictures(model, out / "pictures", args.pictures)
+    except OSError as error:  # a picture that cannot be written (atomic_write names it)
+        print(f"fim quickstart: error: {error}", file=sys.stderr)
+        return 1
+    for path in pictures:
         print(f"picture: {path}")
-    print(json.dumps({"eval": str(out / "eval.json"), "checkpoint": str(checkpoint)}))
+    print(json.dumps({"eval": str(eval_json), "checkpoint": str(checkpoint)}))
     return 0
 
 

@@ -1,3 +1,4 @@
+import errno
 import json
 import os
 import signal
@@ -128,3 +129,171 @@ def test_cli_errors(tmp_path, capsys):
     assert data_cli(["info", str(tmp_path)]) == 2
     with pytest.raises(FiMDataError, match="index.json"):
         ShardDataset(tmp_path)
+
+
+def _fake_units(monkeypatch, corrupt: dict[int, tuple[str, float]] | None = None) -> None:
+    """Make every unit one synthetic scene of 4 targets, and spoil the samples numbered in ``corrupt``.
+
+    ``corrupt`` maps the running number of a built sample to ``(field, value)``, written into its first element:
+    the builder must check the samples themselves, whatever a reader lets through.
+    """
+    from scene_factory import straight_scene
+
+    from fim_predictor.data import builder
+
+    monkeypatch.setattr(
+        builder, "unit_scenes", lambda options, unit: iter([(straight_scene(num_agents=4), np.arange(4))])
+    )
+    original, count = builder.build_sample, {"n": 0}
+
+    def build_sample(scene, target, config):
+        sample = original(scene, target, config)
+        count["n"] += 1
+        if count["n"] in (corrupt or {}):
+            name, value = corrupt[count["n"]]
+            getattr(sample, name).reshape(-1)[0] = value
+        return sample
+
+    monkeypatch.setattr(builder, "build_sample", build_sample)
+
+
+def _build_cli(out: Path, *extra: str) -> int:
+    units = ["--input", "u1.parquet", "u2.parquet"]  # never read: _fake_units replaces the reader
+    return data_cli(["build", "--source", "av2", *units, "--preset", "highway", "--out", str(out), "--no-progress",
+                     *extra])  # fmt: skip
+
+
+def test_build_skips_and_counts_non_finite_or_absurd_samples(tmp_path, monkeypatch, capsys):
+    corrupt = {2: ("agent_features", np.inf), 3: ("future", 1e20), 6: ("origin", np.nan), 7: ("lane_features", np.nan)}
+    _fake_units(monkeypatch, corrupt)
+    assert _build_cli(tmp_path / "out") == 0
+    want = {"sample: non-finite agent_features": 1, "sample: future beyond 100000": 1,
+            "sample: non-finite origin": 1, "sample: non-finite lane_features": 1}  # fmt: skip
+    assert json.loads(capsys.readouterr().out)["skipped"] == want  # the printed report
+    index = json.loads((tmp_path / "out" / "index.json").read_text())
+    assert index["complete"] and index["samples"] == 4 and index["skipped"] == want
+    record = json.loads((tmp_path / "out" / "shards" / "shard_00000.json").read_text())
+    assert any("track a1: non-finite agent_features" in e for e in record["examples"])
+    ds = ShardDataset(tmp_path / "out")
+    assert len(ds) == 4
+    for i in range(4):
+        assert all(np.isfinite(v).all() for v in vars(ds[i]).values() if v.dtype.kind == "f")
+
+
+def test_build_without_a_usable_sample_fails(tmp_path, monkeypatch, capsys):
+    _fake_units(monkeypatch, {n: ("future", np.nan) for n in range(1, 9)})
+    assert _build_cli(tmp_path / "out") == 1
+    err = capsys.readouterr().err
+    assert "holds no samples" in err and "'sample: non-finite future': 8" in err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--grid", "0", "0", "0"], "--grid H must be a whole number"),
+        (["--grid", "32.5", "16", "2"], "--grid H must be a whole number"),
+        (["--grid", "32", "16", "nan"], "--grid RES must be a finite"),
+        (["--units-per-shard", "-1"], "--units-per-shard: expected an integer >= 1"),
+        (["--limit", "-1"], "--limit: expected an integer >= 1"),
+        (["--workers", "0"], "--workers: expected an integer >= 1"),
+        (["--source", "highway", "--episode-seconds", "0"], "episode_seconds must be a positive, finite"),
+        (["--source", "highway", "--episode-seconds", "nan"], "episode_seconds must be a positive, finite"),
+        (["--source", "highway", "--episode-seconds", "3"], "raise episode_seconds"),
+    ],
+)
+def test_build_refuses_bad_settings(tmp_path, capsys, args, message):
+    argv = ["build", "--source", "av2", "--input", str(tmp_path), "--out", str(tmp_path / "o"), *args]
+    try:
+        code = data_cli(argv)
+    except SystemExit as exit_:  # argparse's own refusal
+        code = exit_.code
+    assert code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_build_out_must_be_a_folder(tmp_path, monkeypatch, capsys):
+    _fake_units(monkeypatch)
+    (tmp_path / "file").write_text("x")
+    assert _build_cli(tmp_path / "file") == 2
+    assert "is a file; expected a folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "content",
+    [b"{bad json", b"[1, 2]", b"\xff\xfe not utf-8", b'{"options": 3}', b"[" * 100_000],
+    ids=["json", "list", "utf8", "shape", "deep"],
+)
+def test_corrupt_index_is_a_clean_error(tmp_path, capsys, monkeypatch, content):
+    (tmp_path / "index.json").write_bytes(content)
+    assert data_cli(["info", str(tmp_path)]) == 2
+    assert "is not a readable build index" in capsys.readouterr().err
+    with pytest.raises(FiMDataError, match="index.json"):
+        ShardDataset(tmp_path)
+    _fake_units(monkeypatch)
+    assert _build_cli(tmp_path) == 2  # resuming into it: unreadable, or not the index of this build
+    assert f"{tmp_path / 'index.json'}: " in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("target", "code"), [("fsync", errno.ENOSPC), ("fsync", errno.EROFS), ("mkdir", errno.EACCES)])
+def test_unwritable_output_is_a_clean_error(tmp_path, monkeypatch, capsys, target, code):
+    _fake_units(monkeypatch)
+    real_fsync, real_mkdir = os.fsync, Path.mkdir
+
+    def fail(*args, **kwargs):
+        raise OSError(code, os.strerror(code))
+
+    if target == "fsync":  # the disk fills (or turns read-only) while a shard is written
+        monkeypatch.setattr(os, "fsync", fail)
+    else:
+        monkeypatch.setattr(Path, "mkdir", fail)
+    assert _build_cli(tmp_path / "out") == 1
+    err = capsys.readouterr().err
+    assert "could not write" in err and os.strerror(code) in err and "Traceback" not in err
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    monkeypatch.setattr(Path, "mkdir", real_mkdir)
+    assert not list(tmp_path.rglob(".*.tmp"))  # no temporary file is left behind
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                stat = (proc / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                kids.append(int(proc.name))
+    return kids
+
+
+def _running(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_workers_end_with_a_killed_builder(tmp_path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "fim_predictor.data", "build", "--source", "highway", "--env-ids", "highway-v0",
+           "--episodes", "12", "--episode-seconds", "6", "--units-per-shard", "1", "--workers", "2", "--out", str(out),
+           "--no-progress"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list((out / "shards").glob("shard_*.json")):  # the workers are building
+        assert proc.poll() is None and time.monotonic() < deadline, "the build ended before it could be killed"
+        time.sleep(0.02)
+    workers = _children(proc.pid)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert workers
+    deadline = time.monotonic() + 10
+    while any(_running(pid) for pid in workers):
+        assert time.monotonic() < deadline, f"workers {[p for p in workers if _running(p)]} outlived the builder"
+        time.sleep(0.05)
+    done = sorted(p.name for p in (out / "shards").glob("shard_*.json"))
+    time.sleep(1.0)
+    assert sorted(p.name for p in (out / "shards").glob("shard_*.json")) == done  # nobody writes any more

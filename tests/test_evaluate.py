@@ -1,4 +1,6 @@
+import errno
 import json
+import os
 
 import numpy as np
 import pytest
@@ -172,3 +174,95 @@ def test_fim_front(capsys):
     with pytest.raises(SystemExit) as info:
         fim_main(["evaluate", "--help"])
     assert info.value.code == 0 and "--submission" in capsys.readouterr().out
+
+
+def _copy_split(root, tmp_path):
+    import shutil
+
+    return shutil.copytree(root / "data" / "val", tmp_path / "val")
+
+
+def _edit_shard(split, edit):
+    path = split / "shards" / "shard_00000.npz"
+    with np.load(path) as data:
+        arrays = {k: data[k].copy() for k in data.files}
+    edit(arrays)
+    with open(path, "wb") as handle:
+        np.savez(handle, **arrays)
+    return path
+
+
+def test_unusable_samples_are_skipped_counted_and_named(setup, capsys, tmp_path):
+    root, ckpt = setup
+    split = _copy_split(root, tmp_path)
+
+    def spoil(arrays):
+        arrays["agent_features"][1, 0, -1, 0] = np.inf  # a dataset built before the builder checked samples
+        arrays["future"][3, 0, 0] = 1e20
+
+    shard = _edit_shard(split, spoil)
+    out = tmp_path / "m.json"
+    code, _, err = run(capsys, "--checkpoint", ckpt, "--data", split, "--limit", 5, "--out", out)
+    assert code == 0, err
+    assert f"{shard} sample 1" in err and "non-finite agent_features" in err and f"{shard} sample 3" in err
+    report = json.loads(out.read_text())
+    assert report["samples"] == 3 and report["skipped"] == {"future beyond 100000": 1, "non-finite agent_features": 1}
+    assert report["rows"][MODEL_ROW]["argoverse"]["count"] == 3 and len(report["skipped_examples"]) == 2
+    _edit_shard(split, lambda arrays: arrays["lane_features"].fill(np.nan))
+    code, _, err = run(capsys, "--checkpoint", ckpt, "--data", split, "--limit", 5)
+    assert code == 1 and "none of the 5 samples is usable" in err
+
+
+@pytest.mark.parametrize("damage", ["truncate", "header", "rows"])
+def test_damaged_shard_is_a_clean_error(setup, capsys, tmp_path, damage):
+    root, ckpt = setup
+    split = _copy_split(root, tmp_path)
+    shard = split / "shards" / "shard_00000.npz"
+    raw = bytearray(shard.read_bytes())
+    if damage == "truncate":
+        shard.write_bytes(raw[: len(raw) // 2])
+    elif damage == "header":  # the first array's npy header, inside the zip
+        start = raw.index(b"\x93NUMPY")
+        raw[start + 10 : start + 40] = b"\xff" * 30
+        shard.write_bytes(bytes(raw))
+    else:  # a whole file, but with fewer samples than index.json says
+        _edit_shard(split, lambda arrays: arrays.update({k: v[:2] for k, v in arrays.items()}))
+    code, _, err = run(capsys, "--checkpoint", ckpt, "--data", split)
+    assert code == 1 and str(shard) in err and "rebuild" in err and "Traceback" not in err
+
+
+def test_output_file_errors(setup, capsys, tmp_path, monkeypatch):
+    root, ckpt = setup
+    data = ["--checkpoint", ckpt, "--data", root / "data", "--split", "val", "--limit", 2]
+    (tmp_path / "dir.json").mkdir()
+    code, _, err = run(capsys, *data, "--out", tmp_path / "dir.json")
+    assert code == 1 and "--out" in err and "is a directory" in err
+    code, _, err = run(capsys, *data, "--submission", "nuscenes", "--submission-out", tmp_path / "dir.json")
+    assert code == 1 and "--submission-out" in err and "is a directory" in err
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    code, _, err = run(capsys, *data, "--out", tmp_path / "m.json")
+    assert code == 1 and f"could not write {tmp_path / 'm.json'}" in err and "No space left" in err
+    assert not (tmp_path / "m.json").exists() and not list(tmp_path.glob(".*.tmp"))
+
+
+@pytest.mark.parametrize(
+    ("source", "folder", "name"),
+    [("waymo", "waymo_open_motion", "womd"), ("interaction", "interaction", "interaction"),
+     ("commonroad", "commonroad_ngsim", "commonroad")],
+)  # fmt: skip
+def test_evaluate_samples_of_the_new_readers(shared_data, capsys, tmp_path, source, folder, name):
+    config = tiny_config()
+    options = SourceOptions(source=source, inputs=(str(shared_data / folder),))
+    summary = build_dataset(options, config.sample_config(), tmp_path / "data", progress=False)
+    assert summary.samples > 0 and not summary.skipped
+    out = tmp_path / "metrics.json"
+    ckpt = write_checkpoint(tmp_path / "tiny.pt", config)
+    code, stdout, stderr = run(capsys, "--checkpoint", ckpt, "--data", tmp_path / "data", "--k", 3, "--out", out)
+    assert code == 0, stderr
+    report = json.loads(out.read_text())
+    assert report["samples"] == summary.samples and report["sources"] == {name: summary.samples}
+    assert np.isfinite(report["rows"][MODEL_ROW]["argoverse"]["minFDE_3"]) and "nuScenes convention" not in stdout

@@ -393,6 +393,8 @@ def test_unknown_target():
         np.full(SMALL.shape, np.nan),
         lambda scene, target: np.zeros((4, 4)),
         lambda scene, target: np.full(SMALL.shape, np.inf),
+        np.full(SMALL.shape, 1e39),  # finite, but inf as the float32 map the env steps on
+        lambda scene, target: np.full(SMALL.shape, -1e39),
     ],
 )
 def test_bad_reward_maps(reward):

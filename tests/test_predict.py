@@ -1,4 +1,6 @@
+import errno
 import json
+import os
 
 import numpy as np
 import pytest
@@ -177,3 +179,112 @@ def test_fim_front(capsys):
     with pytest.raises(SystemExit) as info:
         fim_main(["predict", "--help"])
     assert info.value.code == 0 and "--out-png" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("fault", ["json_is_dir", "png_is_dir", "parent_is_file", "disk_full"])
+def test_unwritable_outputs_are_clean_errors(checkpoints, capsys, tmp_path, monkeypatch, fault):
+    scene = save_scene_npz(straight_scene(), tmp_path / "scene.npz")
+    out_json, out_png = tmp_path / "p.json", tmp_path / "p.png"
+    want = {"json_is_dir": "--out-json", "png_is_dir": "--out-png", "parent_is_file": "is a file, not a folder",
+            "disk_full": "could not write"}[fault]  # fmt: skip
+    if fault == "json_is_dir":
+        out_json.mkdir()
+    elif fault == "png_is_dir":
+        out_png.mkdir()
+    elif fault == "parent_is_file":
+        (tmp_path / "f").write_text("x")
+        out_json = tmp_path / "f" / "p.json"
+    else:
+
+        def full(fd):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        monkeypatch.setattr(os, "fsync", full)
+    argv = ["--checkpoint", checkpoints["10hz"], scene, "--device", "cpu", "--out-json", out_json, "--out-png", out_png]
+    code = main(list(map(str, argv)))
+    err = capsys.readouterr().err
+    assert code == 1 and want in err and "Traceback" not in err
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+# ---------------------------------------------------------------------------------------------------- new formats
+@pytest.fixture(scope="module")
+def new_format_files(shared_data):
+    interaction = shared_data / "interaction"
+    files = {
+        "waymo": shared_data / "waymo_open_motion" / "motion_data_one_scenario.tfrecord",
+        "interaction": interaction / "recorded_trackfiles" / "DR_USA_Intersection_EP0" / "vehicle_tracks_000.csv",
+        "osm": interaction / "maps" / "DR_USA_Intersection_EP0.osm",
+        "commonroad": shared_data / "commonroad_ngsim" / "USA_US101-4_1_T-1.xml",
+    }
+    missing = [str(p) for p in files.values() if not p.is_file()]
+    if missing:
+        pytest.skip(f"shared files not found: {missing}")
+    return files
+
+
+def assert_predicts(data, scene):
+    """The JSON is a prediction of ``scene``'s focal agent, with its own future as the ground truth."""
+    cur, focal = scene.current_index, scene.focal_index
+    assert data["scenario_id"] == scene.scenario_id and data["track_id"] == str(scene.track_ids[focal])
+    assert np.allclose(data["current_position"], scene.positions[focal, cur])
+    assert np.allclose(data["ground_truth"], scene.positions[focal, cur + 1 : cur + 9], atol=1e-3)
+    assert len(data["predictions"]) == 3
+
+
+def read_outputs_named(stem):
+    png = stem.with_name(stem.name + ".png").read_bytes()
+    assert png.startswith(PNG_MAGIC) and len(png) > 10_000
+    return json.loads(stem.with_name(stem.name + ".json").read_text())
+
+
+def test_predict_picks_a_scenario_of_a_waymo_shard(checkpoints, new_format_files, capsys, tmp_path):
+    from fim_env.scenes.loader import load_scenes
+
+    shard = tmp_path / "validation.tfrecord-00000-of-00150"  # two records: the shared scenario twice
+    shard.write_bytes(new_format_files["waymo"].read_bytes() * 2)
+    code = main(["--checkpoint", str(checkpoints["10hz"]), str(shard), "--device", "cpu", "--scene-index", "1"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    # default output names keep the whole shard name (its shards would share a stem) and carry the index
+    data = read_outputs_named(tmp_path / "validation.tfrecord-00000-of-00150.scene1.prediction")
+    assert data["scene_index"] == 1 and data["source"] == "womd"
+    assert_predicts(data, load_scenes(shard)[1])
+    code, _, err = run(capsys, tmp_path, "--checkpoint", checkpoints["10hz"], shard, "--scene-index", 2)
+    assert code == 1 and str(shard) in err and "--scene-index" in err and "holds 2 scenarios" in err
+    assert "Traceback" not in err and not (tmp_path / "p.json").exists()
+
+
+def test_predict_picks_a_window_of_an_interaction_recording(checkpoints, new_format_files, capsys, tmp_path):
+    from fim_env.scenes.interaction import load_interaction
+
+    csv_file = new_format_files["interaction"]
+    windows = load_interaction(csv_file)
+    code, _, err = run(capsys, tmp_path, "--checkpoint", checkpoints["10hz"], csv_file, "--scene-index", 3)
+    assert code == 0, err  # an INTERACTION .csv is not sent to the Argoverse 1 reader
+    data = read_outputs(tmp_path)
+    assert data["scene_index"] == 3 and data["source"] == "interaction"
+    assert_predicts(data, windows[3])
+    argv = ["--checkpoint", checkpoints["10hz"], csv_file, "--map", new_format_files["osm"]]
+    code, _, err = run(capsys, tmp_path, *argv, "--scene-index", 3)
+    assert code == 0, err
+    assert_predicts(read_outputs(tmp_path), windows[3])
+    code, _, err = run(capsys, tmp_path, *argv, "--scene-index", len(windows))
+    assert code == 1 and str(csv_file) in err and f"holds {len(windows)} windows" in err
+
+
+def test_predict_commonroad_and_single_scene_index(checkpoints, new_format_files, capsys, tmp_path):
+    from fim_env.scenes.commonroad import load_commonroad
+
+    xml = new_format_files["commonroad"]
+    code, _, err = run(capsys, tmp_path, "--checkpoint", checkpoints["10hz"], xml)
+    assert code == 0, err
+    data = read_outputs(tmp_path)
+    assert data["scene_index"] == 0 and data["source"] == "commonroad"
+    assert_predicts(data, load_commonroad(xml))
+    (tmp_path / "p.json").unlink()
+    # checked before the checkpoint is read: a missing checkpoint is not the error reported
+    code, _, err = run(capsys, tmp_path, "--checkpoint", tmp_path / "missing.pt", xml, "--scene-index", 1)
+    assert code == 1 and str(xml) in err and "--scene-index" in err and "holds 1 scene" in err
+    code, _, err = run(capsys, tmp_path, "--checkpoint", checkpoints["10hz"], xml, "--map", new_format_files["osm"])
+    assert code == 1 and "--map" in err and not (tmp_path / "p.json").exists()

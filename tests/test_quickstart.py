@@ -50,3 +50,37 @@ def test_quickstart_default_beats_constant_velocity(tmp_path):
     rows = json.loads((out / "eval.json").read_text())["rows"]
     fim = rows["FiM"]["argoverse"]["brier-minFDE_6"]
     assert fim < rows["constant velocity"]["argoverse"]["brier-minFDE_6"]
+
+
+@pytest.mark.parametrize("fault", ["eval_json_is_dir", "disk_full"])
+def test_quickstart_unwritable_eval_json_is_a_clean_error(tmp_path, capsys, monkeypatch, fault):
+    """Training, loading and evaluating are stubbed out: only the writing of ``eval.json`` is under test."""
+    import errno
+    import os
+    from types import SimpleNamespace
+
+    import fim_predictor.evaluate
+    import fim_predictor.inference
+    import fim_predictor.training
+
+    trained = []
+    monkeypatch.setattr(fim_predictor.training, "train", lambda config, resume: trained.append(1))
+    monkeypatch.setattr(fim_predictor.inference, "load_predictor", lambda path: (SimpleNamespace(), path))
+    monkeypatch.setattr(fim_predictor.evaluate, "open_split", lambda data, split: [])
+    monkeypatch.setattr(fim_predictor.evaluate, "evaluate_model", lambda *a, **k: ({"samples": 1}, None))
+    out = tmp_path / "qs"
+    if fault == "eval_json_is_dir":
+        (out / "eval.json").mkdir(parents=True)
+        want = f"{out / 'eval.json'} is a directory"
+    else:
+
+        def full(fd):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        monkeypatch.setattr(os, "fsync", full)
+        want = f"could not write {out / 'eval.json'} ({os.strerror(errno.ENOSPC)})"
+    assert quickstart(["--out", str(out), "--pictures", "0", "--set", *TINY]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("fim quickstart: error:") and want in err and "Traceback" not in err
+    assert trained == ([] if fault == "eval_json_is_dir" else [1])  # a directory is found before training
+    assert not list(out.glob(".*.tmp")) and not (out / "eval.json").is_file()

@@ -130,6 +130,7 @@ def test_resolve_target_errors():
         resolve_target(replace(scene, valid=valid), 1)
 
 
-def test_bad_weights_rejected():
-    with pytest.raises(ValueError, match="lane"):
-        FeatureReward(lane=float("nan"))
+@pytest.mark.parametrize("weight", [float("nan"), float("inf"), 1e39, -1e39])
+def test_bad_weights_rejected(weight):
+    with pytest.raises(ValueError, match="lane"):  # 1e39 is finite but float32 weights would hold inf
+        FeatureReward(lane=weight)

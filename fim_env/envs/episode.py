@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from fim_env.grid import GridSpec, demo_path
-from fim_env.rewards import FEATURE_NAMES, FeatureReward, GridFrame, resolve_target, scene_grid_frame
+from fim_env.rewards import FEATURE_NAMES, MAX_REWARD, FeatureReward, GridFrame, resolve_target, scene_grid_frame
 from fim_env.scenes.scene import Scene
 
 __all__ = ["Episode", "RewardSource", "build_episode", "check_reward_map"]
@@ -59,7 +59,8 @@ def check_reward_map(value: Any, shape: tuple[int, int]) -> np.ndarray:
     """A reward map as ``[H, W]`` float32 (a leading batch dimension of 1 is dropped).
 
     Raises:
-        ValueError: Naming ``reward``, for a wrong shape or non-finite values.
+        ValueError: Naming ``reward``, for a wrong shape, non-finite values or values beyond float32
+            (:data:`~fim_env.rewards.MAX_REWARD`, which the float32 map would hold as ``inf``).
     """
     if hasattr(value, "detach"):  # a torch tensor
         value = value.detach().cpu().numpy()
@@ -76,6 +77,13 @@ def check_reward_map(value: Any, shape: tuple[int, int]) -> np.ndarray:
         raise ValueError(
             f"reward map must be finite (block cells with `blocked` instead of -inf), found {arr[tuple(bad)]} "
             f"at cell {tuple(int(v) for v in bad)}"
+        )
+    too_big = np.abs(arr) > MAX_REWARD
+    if too_big.any():
+        bad = np.argwhere(too_big)[0]
+        raise ValueError(
+            f"reward map values must fit float32 (|r| <= {MAX_REWARD:.3g}), found {arr[tuple(bad)]:g} at cell "
+            f"{tuple(int(v) for v in bad)}"
         )
     return arr.astype(np.float32)
 

@@ -11,7 +11,7 @@ from fim_env.envs.episode import Episode, _lanes_near
 from fim_env.envs.shared_frame import frame_features, frame_occupancy, resample_map
 from fim_env.geometry import resample_polyline
 from fim_env.grid import GridSpec, rasterize_path
-from fim_env.rewards import FEATURE_NAMES, FeatureReward, GridFrame
+from fim_env.rewards import FEATURE_NAMES, MAX_REWARD, FeatureReward, GridFrame
 from fim_env.scenes.scene import Scene
 
 __all__ = ["Layout", "build_layout", "shared_path_errors"]
@@ -130,8 +130,8 @@ def build_layout(
         fill = maps.reshape(len(maps), -1).min(axis=1)
     else:
         fill = float(outside_reward)
-        if not np.isfinite(fill):
-            raise ValueError(f"outside_reward must be a finite number or 'min', got {outside_reward!r}")
+        if not (np.isfinite(fill) and abs(fill) <= MAX_REWARD):  # the maps are float32: 1e39 would become inf
+            raise ValueError(f"outside_reward must be a finite float32 number or 'min', got {outside_reward!r}")
     reward = np.stack(
         [
             resample_map(

@@ -26,6 +26,16 @@ from scipy.spatial import cKDTree
 
 from fim_env.errors import FiMDataError
 from fim_env.scenes.agent_types import AgentType
+from fim_env.scenes.checks import (
+    MAX_COORDINATE,
+    MAX_ROWS,
+    MAX_TIMESTAMP,
+    check_count,
+    check_file_size,
+    check_magnitude,
+    check_points,
+    check_scene_size,
+)
 from fim_env.scenes.scene import LaneSegment, Scene, SceneMap
 
 __all__ = ["AV1_CITY_IDS", "find_av1_map", "load_av1", "load_av1_map"]
@@ -63,9 +73,10 @@ def load_av1(
         (lane id -> ``{"turn_direction": str, "has_traffic_control": bool}``).
 
     Raises:
-        FiMDataError: On a missing or unreadable file, missing columns, non-numeric or non-finite X/Y/TIMESTAMP,
-            timestamps not ~0.1 s apart, duplicate (TRACK_ID, TIMESTAMP) rows, not exactly one AGENT, more than
-            one AV, an unknown OBJECT_TYPE or city, or a malformed map.
+        FiMDataError: On a missing or unreadable file, missing columns, non-numeric, non-finite or out-of-range
+            X/Y/TIMESTAMP (see :mod:`~fim_env.scenes.checks`), timestamps not ~0.1 s apart, duplicate
+            (TRACK_ID, TIMESTAMP) rows, not exactly one AGENT, more than one AV, an unknown OBJECT_TYPE or city,
+            more rows, steps or tracks than the limits, physically impossible speeds, or a malformed map.
 
     """
     path = Path(csv)
@@ -95,6 +106,7 @@ def load_av1(
     agent = rank[inverse.reshape(-1)]
     track_ids = uniq[order].astype(str)
     n = track_ids.size
+    check_scene_size(path, "TRACK_ID", n, num_steps)
     keys, counts = np.unique(agent * num_steps + steps, return_counts=True)
     if (counts > 1).any():
         key = int(keys[np.argmax(counts > 1)])
@@ -158,16 +170,19 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
     """Read and check the six columns as ``[R]`` arrays (TIMESTAMP, X, Y float64, the others str)."""
     if not path.is_file():
         raise FiMDataError(path, "csv", "an existing AV1 sequence CSV file", "no such file")
+    check_file_size(path, "csv", "AV1 sequence CSV file")
     options = pacsv.ConvertOptions(column_types={name: pa.string() for name in _COLUMNS})
     try:
         table = pacsv.read_csv(path, convert_options=options)
+        names = table.column_names  # decoded here: a header of bad UTF-8 fails on access
     except (pa.ArrowException, OSError, UnicodeDecodeError) as exc:
         raise FiMDataError(path, "csv", "a readable CSV file", f"{type(exc).__name__}: {exc}") from exc
-    missing = [name for name in _COLUMNS if name not in table.column_names]
+    missing = [name for name in _COLUMNS if name not in names]
     if missing:
         raise FiMDataError(path, ", ".join(missing), "the AV1 columns " + ", ".join(_COLUMNS), "missing")
     if table.num_rows == 0:
         raise FiMDataError(path, "rows", "at least one row", "none")
+    check_count(path, "rows", table.num_rows, MAX_ROWS, "rows")
     cols = {}
     for name in _COLUMNS:
         column = table.column(name).combine_chunks()
@@ -182,6 +197,8 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
             bad = ~np.isfinite(values)
             if bad.any():
                 raise FiMDataError(path, name, "finite values", f"{values[bad][0]} in row {int(np.argmax(bad))}")
+            limit, unit = (MAX_TIMESTAMP, "s") if name == "TIMESTAMP" else (MAX_COORDINATE, "m")
+            check_magnitude(path, name, values, limit, "values within +-{:g} " + unit)
         cols[name] = values
     return cols
 
@@ -352,6 +369,7 @@ def _lane(
         return None if value == "None" else value
 
     centerline = np.asarray([nodes[r] for r in refs], dtype=np.float64)
+    check_points(path, f"{where}.nd", centerline, min_points=2)  # float() reads "inf" and "nan" too
     centerline.flags.writeable = False  # shared between scenes through the parse cache
     lane = LaneSegment(
         lane_id=lane_id,

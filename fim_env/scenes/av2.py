@@ -12,17 +12,35 @@ the centerline is the mean of the two lane boundaries resampled (by arc length) 
 from __future__ import annotations
 
 import json
+import re
+from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from fim_env.errors import FiMDataError
 from fim_env.geometry import resample_polyline
 from fim_env.scenes.agent_types import AgentType
+from fim_env.scenes.checks import (
+    MAX_FILE_BYTES,
+    MAX_LANE_LINKS,
+    MAX_LANES,
+    MAX_MAP_FEATURES,
+    MAX_POLYLINE_POINTS,
+    MAX_ROWS,
+    MAX_STEPS,
+    MAX_TEXT_CHARS,
+    check_coordinates,
+    check_count,
+    check_file_size,
+    check_scene_size,
+    describe,
+)
 from fim_env.scenes.scene import LaneSegment, Scene, SceneMap
 
 __all__ = ["AV2_OBJECT_TYPES", "load_av2", "load_av2_map"]
@@ -68,6 +86,17 @@ _KIND_CHECK = {
     "string": lambda t: pa.types.is_string(t) or pa.types.is_large_string(t) or pa.types.is_string_view(t),
 }
 _MIN_CENTERLINE_POINTS = 10  # as av2's ArgoverseStaticMap.get_lane_segment_centerline
+_CITY_CODES = {
+    "austin": "ATX",
+    "dearborn": "DTW",
+    "miami": "MIA",
+    "palo-alto": "PAO",
+    "pittsburgh": "PIT",
+    "washington-dc": "WDC",
+}
+"""AV2 city names and the codes in sensor-dataset map names (``log_map_archive_<log>____<CODE>_city_<n>.json``)."""
+_CITY_IN_NAME = re.compile(r"____([A-Z]{3})_city_")
+_MAX_INT_ID = 10**MAX_TEXT_CHARS  # longer integer ids would print as more than MAX_TEXT_CHARS digits
 _LANE_KEYS = (
     "id",
     "lane_type",
@@ -86,8 +115,10 @@ def load_av2(scenario_parquet: str | PathLike[str], map_json: str | PathLike[str
 
     Args:
         scenario_parquet: The ``scenario_<id>.parquet`` file.
-        map_json: The ``log_map_archive_*.json`` vector map. ``None`` looks for one next to the parquet file
-            (preferring a name that contains the scenario id); if there is none the scene's map is empty.
+        map_json: The ``log_map_archive_*.json`` vector map, used as given. ``None`` looks next to the parquet
+            file for the one whose name contains the scenario id (and, where the name has a city code, the
+            scenario's city); with no map there the scene's map is empty, and with only other logs' maps
+            there the scenario is refused (pass one explicitly to use it anyway).
 
     Returns:
         The scene: ``T = num_timestamps`` steps, ``current_index`` the last observed step (49), agents in order of
@@ -96,24 +127,24 @@ def load_av2(scenario_parquet: str | PathLike[str], map_json: str | PathLike[str
         ``slice_id``, ``object_category`` (``[N]`` int64) and ``map_file``.
 
     Raises:
-        FiMDataError: On a missing or unreadable file, missing columns, wrong dtypes, nulls, non-finite values,
-            duplicate (track_id, timestep) rows, unknown object types, a focal track that is missing or absent at
-            the current step, or a malformed map.
+        FiMDataError: On a missing or unreadable file, missing columns, wrong dtypes, nulls, invalid UTF-8,
+            non-finite or physically impossible values, duplicate (track_id, timestep) rows, unknown object
+            types, a focal track that is missing or absent at the current step, more rows, steps or tracks than
+            the limits of :mod:`~fim_env.scenes.checks` (checked before the arrays are allocated), only
+            another log's map beside the file, or a malformed map.
 
     """
     path = Path(scenario_parquet)
     if not path.is_file():
         raise FiMDataError(path, "scenario_parquet", "an existing AV2 scenario parquet file", "no such file")
-    try:
-        table = pq.read_table(path)
-    except (pa.ArrowException, OSError) as exc:
-        raise FiMDataError(path, "parquet", "a readable Apache Parquet file", f"{type(exc).__name__}: {exc}") from exc
+    table = _read_table(path)
     cols = _columns(table, path)
     if table.num_rows == 0:
         raise FiMDataError(path, "rows", "at least one (track, timestep) row", "an empty table")
     const = {name: _constant(cols, name, path) for name in (*_REQUIRED, *_OPTIONAL) if name in cols and _is_const(name)}
 
     num_steps = int(const["num_timestamps"])
+    check_count(path, "num_timestamps", num_steps, MAX_STEPS, "time steps")  # before the time axis is allocated
     step = cols["timestep"].astype(np.int64)
     if num_steps < 1 or step.min() < 0 or step.max() >= num_steps:
         raise FiMDataError(
@@ -125,14 +156,16 @@ def load_av2(scenario_parquet: str | PathLike[str], map_json: str | PathLike[str
     current = int(step[observed].max())
     timestamps, frame_rate = _time_axis(const, num_steps)
 
-    uniq, first, inverse = np.unique(cols["track_id"], return_index=True, return_inverse=True)
+    tracks = cols["track_id"]
+    uniq, first, inverse = np.unique(tracks.codes, return_index=True, return_inverse=True)
     order = np.argsort(first, kind="stable")
     rank = np.empty_like(order)
     rank[order] = np.arange(order.size)
     agent = rank[inverse.reshape(-1)]
-    track_ids = uniq[order].astype(str)
+    track_ids = tracks.labels[uniq[order]].astype(str)
     first_row = first[order]
     n = track_ids.size
+    check_scene_size(path, "num_timestamps", n, num_steps)
     _check_duplicates(path, agent, step, num_steps, track_ids)
 
     type_ids = _object_types(path, cols["object_type"])
@@ -177,7 +210,7 @@ def load_av2(scenario_parquet: str | PathLike[str], map_json: str | PathLike[str
     scored = [int(i) for i in np.flatnonzero(track_category == SCORED_TRACK) if i != focal]
     ego = np.flatnonzero(track_ids == "AV")
 
-    map_file = _find_map(path, str(const["scenario_id"])) if map_json is None else Path(map_json)
+    map_file = _find_map(path, str(const["scenario_id"]), str(const["city"])) if map_json is None else Path(map_json)
     scene_map = SceneMap() if map_file is None else load_av2_map(map_file)
     map_id = const.get("map_id")
     return Scene(
@@ -214,29 +247,83 @@ def _is_const(name: str) -> bool:
     return name in {"scenario_id", "num_timestamps", "focal_track_id", "city", *_OPTIONAL}
 
 
-def _columns(table: pa.Table, path: Path) -> dict[str, np.ndarray]:
-    """Check the schema and return each known column as a numpy array ``[R]``."""
+@dataclass(frozen=True)
+class _Text:
+    """A string column as ``labels[codes]``: ``[K]`` sorted unique strings and ``[R]`` indices into them.
+
+    Kept apart so that ``R`` rows of long strings are never expanded into an ``[R]`` numpy string array.
+    """
+
+    labels: np.ndarray
+    codes: np.ndarray
+
+
+def _read_table(path: Path) -> pa.Table:
+    """The known columns of the parquet file, string columns dictionary-encoded, sizes checked first."""
+    try:
+        with pq.ParquetFile(path) as parquet:
+            meta, schema = parquet.metadata, parquet.schema_arrow
+        names = [n for n in (*_REQUIRED, *_OPTIONAL) if n in schema.names]
+        text = [n for n in names if _KIND_CHECK["string"](schema.field(n).type)]
+        unpacked = sum(meta.row_group(g).total_byte_size for g in range(meta.num_row_groups))
+    except Exception as exc:  # a damaged footer raises many kinds of errors
+        raise FiMDataError(path, "parquet", "a readable Apache Parquet file", f"{type(exc).__name__}: {exc}") from exc
+    check_count(path, "rows", meta.num_rows, MAX_ROWS, "(track, timestep) rows")
+    check_count(path, "parquet", unpacked, MAX_FILE_BYTES, "bytes unpacked")
+    try:
+        return pq.read_table(path, columns=names, read_dictionary=text)
+    except Exception as exc:  # damaged pages too
+        raise FiMDataError(path, "parquet", "a readable Apache Parquet file", f"{type(exc).__name__}: {exc}") from exc
+
+
+def _columns(table: pa.Table, path: Path) -> dict[str, Any]:
+    """Check the schema and return each known column as a numpy array ``[R]`` (strings as :class:`_Text`)."""
     missing = [name for name in _REQUIRED if name not in table.column_names]
     if missing:
         raise FiMDataError(path, ", ".join(missing), "the AV2 scenario columns " + ", ".join(_REQUIRED), "missing")
-    out: dict[str, np.ndarray] = {}
+    out: dict[str, Any] = {}
     for name, kind in {**_REQUIRED, **_OPTIONAL}.items():
         if name not in table.column_names:
             continue
-        column = table.column(name).combine_chunks()
-        if pa.types.is_dictionary(column.type):
-            column = column.dictionary_decode()
-        if not _KIND_CHECK[kind](column.type):
-            raise FiMDataError(path, name, f"a {kind} column", str(column.type))
+        column = table.column(name)
+        try:  # parquet readers trust the pages: a damaged file can hold bad UTF-8 or out-of-range indices
+            column.validate(full=True)
+        except pa.ArrowInvalid as exc:
+            raise FiMDataError(path, name, "valid UTF-8 text and in-range dictionary indices", str(exc)) from exc
+        value_type = column.type.value_type if pa.types.is_dictionary(column.type) else column.type
+        if not _KIND_CHECK[kind](value_type):
+            raise FiMDataError(path, name, f"a {kind} column", str(value_type))
         if column.null_count:
             raise FiMDataError(path, name, "no null values", f"{column.null_count} nulls")
+        if kind == "string":
+            out[name] = _text(path, name, column)
+            continue
+        column = column.combine_chunks()
+        if pa.types.is_dictionary(column.type):
+            column = column.dictionary_decode()
         values = column.to_numpy(zero_copy_only=False)
-        out[name] = values.astype(str) if kind == "string" else values.astype(np.float64) if kind == "float" else values
+        out[name] = values.astype(np.float64) if kind == "float" else values
     return out
 
 
-def _constant(cols: dict[str, np.ndarray], name: str, path: Path) -> Any:
-    values = np.unique(cols[name])
+def _text(path: Path, name: str, column: pa.ChunkedArray) -> _Text:
+    """A (validated) string column as :class:`_Text`, its values' length checked."""
+    if not pa.types.is_dictionary(column.type):
+        column = column.dictionary_encode()
+    column = column.unify_dictionaries()
+    dictionary = column.chunk(0).dictionary if column.num_chunks else pa.array([], pa.string())
+    longest = pc.max(pc.utf8_length(dictionary)).as_py() if len(dictionary) else 0
+    check_count(path, name, longest, MAX_TEXT_CHARS, "characters per value")
+    chunks = [c.indices.to_numpy(zero_copy_only=False) for c in column.chunks]
+    indices = np.concatenate(chunks).astype(np.int64) if chunks else np.zeros(0, np.int64)
+    # a file's dictionary may repeat values: fold them so that equal strings get one code
+    labels, fold = np.unique(dictionary.to_numpy(zero_copy_only=False).astype(str), return_inverse=True)
+    return _Text(labels=labels, codes=fold.reshape(-1)[indices])
+
+
+def _constant(cols: dict[str, Any], name: str, path: Path) -> Any:
+    column = cols[name]
+    values = column.labels[np.unique(column.codes)] if isinstance(column, _Text) else np.unique(column)
     if values.size != 1:
         raise FiMDataError(path, name, "one value for the whole scenario", f"{values.size} values")
     return values[0].item()
@@ -263,20 +350,45 @@ def _check_duplicates(path: Path, agent: np.ndarray, step: np.ndarray, num_steps
         )
 
 
-def _object_types(path: Path, names: np.ndarray) -> np.ndarray:
+def _object_types(path: Path, names: _Text) -> np.ndarray:
     """``[R]`` int8 :class:`AgentType` values of the rows' ``object_type`` strings."""
-    uniq, inverse = np.unique(names, return_inverse=True)
-    unknown = [str(u) for u in uniq if str(u) not in AV2_OBJECT_TYPES]
+    present = np.unique(names.codes)
+    unknown = [str(u) for u in names.labels[present] if str(u) not in AV2_OBJECT_TYPES]
     if unknown:
         raise FiMDataError(path, "object_type", "one of " + ", ".join(AV2_OBJECT_TYPES), ", ".join(map(repr, unknown)))
-    lut = np.asarray([int(AV2_OBJECT_TYPES[str(u)]) for u in uniq], dtype=np.int8)
-    return lut[inverse.reshape(-1)]
+    lut = np.zeros(names.labels.size, dtype=np.int8)
+    lut[present] = [int(AV2_OBJECT_TYPES[str(u)]) for u in names.labels[present]]
+    return lut[names.codes]
 
 
-def _find_map(path: Path, scenario_id: str) -> Path | None:
+def _find_map(path: Path, scenario_id: str, city: str) -> Path | None:
+    """The map beside ``path`` named for the scenario (and its city), None if there is no map at all.
+
+    Raises:
+        FiMDataError: If the only maps there belong to other logs or another city (a wrong map would be used
+            silently otherwise).
+    """
     candidates = sorted(path.parent.glob("log_map_archive_*.json"))
-    matching = [c for c in candidates if scenario_id in c.name]
-    return (matching or candidates or [None])[0]
+    code = _CITY_CODES.get(city.lower())
+    matching = [
+        c
+        for c in candidates
+        if scenario_id
+        and scenario_id in c.name
+        and (code is None or (m := _CITY_IN_NAME.search(c.name)) is None or m.group(1) == code)
+    ]
+    if matching:
+        return matching[0]
+    if candidates:
+        others = ", ".join(c.name for c in candidates[:3]) + (", ..." if len(candidates) > 3 else "")
+        raise FiMDataError(
+            path,
+            "map_json",
+            f"a map log_map_archive_*{scenario_id}*.json of this scenario (city {city}) beside it, or a map "
+            "passed explicitly",
+            f"only maps of other logs or cities: {others}",
+        )
+    return None
 
 
 # ---------------------------------------------------------------------------------------------------- map
@@ -298,10 +410,11 @@ def load_av2_map(map_json: str | PathLike[str]) -> SceneMap:
     path = Path(map_json)
     if not path.is_file():
         raise FiMDataError(path, "map_json", "an existing AV2 map JSON file", "no such file")
+    check_file_size(path, "map_json", "AV2 map JSON file")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FiMDataError(path, "json", "a valid JSON document", str(exc)) from exc
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # ValueError: also ints of > 4300 digits
+        raise FiMDataError(path, "json", "a valid JSON document (nested at most ~1000 deep)", str(exc)) from exc
     if not isinstance(data, dict):
         raise FiMDataError(path, "json", "an object with lane_segments, drivable_areas, pedestrian_crossings")
     for key in ("lane_segments", "drivable_areas", "pedestrian_crossings"):
@@ -309,6 +422,9 @@ def load_av2_map(map_json: str | PathLike[str]) -> SceneMap:
             raise FiMDataError(
                 path, key, "an object keyed by id", "missing" if key not in data else type(data[key]).__name__
             )
+    check_count(path, "lane_segments", len(data["lane_segments"]), MAX_LANES, "lanes")
+    areas_and_crossings = len(data["drivable_areas"]) + len(data["pedestrian_crossings"])
+    check_count(path, "drivable_areas", areas_and_crossings, MAX_MAP_FEATURES, "areas and crossings")
     lanes = tuple(_lane(path, key, record) for key, record in data["lane_segments"].items())
     areas = tuple(
         _points(
@@ -352,6 +468,7 @@ def _lane(path: Path, key: str, rec: Any) -> LaneSegment:
     for name in ("predecessors", "successors"):
         if not isinstance(rec[name], list):
             raise FiMDataError(path, f"{where}.{name}", "a list of lane ids", type(rec[name]).__name__)
+        check_count(path, f"{where}.{name}", len(rec[name]), MAX_LANE_LINKS, "lane ids")
         links[name] = tuple(_lane_id(path, f"{where}.{name}", v) for v in rec[name])
     return LaneSegment(
         lane_id=_lane_id(path, f"{where}.id", rec["id"]),
@@ -370,8 +487,13 @@ def _lane(path: Path, key: str, rec: Any) -> LaneSegment:
 def _lane_id(path: Path, field: str, value: Any, optional: bool = False) -> str | None:
     if value is None and optional:
         return None
-    if isinstance(value, bool) or not isinstance(value, int | str) or (isinstance(value, str) and not value):
-        raise FiMDataError(path, field, "a lane id (integer)" + (" or null" if optional else ""), repr(value))
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | str)
+        or (isinstance(value, str) and not 0 < len(value) <= MAX_TEXT_CHARS)
+        or (isinstance(value, int) and abs(value) >= _MAX_INT_ID)
+    ):
+        raise FiMDataError(path, field, "a lane id (integer)" + (" or null" if optional else ""), describe(value))
     return str(value)
 
 
@@ -381,10 +503,18 @@ def _points(path: Path, field: str, value: Any, min_points: int) -> np.ndarray:
     if not isinstance(value, list) or len(value) < min_points:
         found = f"{len(value)} points" if isinstance(value, list) else type(value).__name__
         raise FiMDataError(path, field, expected, found)
+    check_count(path, field, len(value), MAX_POLYLINE_POINTS, "points")
     try:
-        points = np.asarray([(p["x"], p["y"]) for p in value], dtype=np.float64)
-    except (KeyError, TypeError, ValueError) as exc:
+        pairs = [(p["x"], p["y"]) for p in value]
+    except (KeyError, TypeError) as exc:
         raise FiMDataError(path, field, expected, f"{type(exc).__name__}: {exc}") from exc
-    if not np.isfinite(points).all():
-        raise FiMDataError(path, field, expected, "non-finite coordinates")
+    # numpy would read true as 1.0 and "7.5" as 7.5: only JSON numbers are coordinates
+    bad = next((v for pair in pairs for v in pair if type(v) not in (int, float)), None)
+    if bad is not None:
+        raise FiMDataError(path, field, expected, f"ValueError: {describe(bad)} is not a number")
+    try:
+        points = np.asarray(pairs, dtype=np.float64)
+    except OverflowError as exc:  # an integer beyond float64
+        raise FiMDataError(path, field, expected, f"{type(exc).__name__}: {exc}") from exc
+    check_coordinates(path, field, points)
     return points

@@ -21,6 +21,25 @@ import numpy as np
 
 from fim_env.errors import FiMDataError
 from fim_env.scenes.agent_types import AgentType
+from fim_env.scenes.checks import (
+    MAX_AGENTS,
+    MAX_COORDINATE,
+    MAX_HEADING,
+    MAX_LANE_LINKS,
+    MAX_MAP_FEATURES,
+    MAX_MAP_POINTS,
+    MAX_POLYLINE_POINTS,
+    MAX_SPEED,
+    check_count,
+    check_points,
+    check_scene_size,
+    describe,
+    float_array,
+    is_integer,
+    is_real,
+    text,
+)
+from fim_env.scenes.frame_rate import nominal_frame_rate
 from fim_env.scenes.safe_pickle import safe_load_pickle
 from fim_env.scenes.scene import LaneSegment, Scene, SceneMap
 
@@ -43,6 +62,8 @@ _TRACK_TYPES = {
     "UNSET": AgentType.UNKNOWN,
 }
 _LANE_TYPES = {"SURFACE_STREET": "VEHICLE", "FREEWAY": "VEHICLE", "BIKE_LANE": "BIKE", "BUS": "BUS"}
+_STATE_WIDTH = 8  # most numbers per step of one state array (position has 3)
+_INVALID_STEP_LIMITS = {"position": MAX_COORDINATE, "heading": MAX_HEADING, "velocity": MAX_SPEED}
 
 
 def load_scenarionet(pkl: str | PathLike[str], *, native_rate: bool = False, current_index: int | None = None) -> Scene:
@@ -79,8 +100,11 @@ def load_scenarionet(pkl: str | PathLike[str], *, native_rate: bool = False, cur
         ``native_rate``; timestamps relative to the first step.
 
     Raises:
-        FiMDataError: For an unreadable pickle, a missing key, an array whose length differs from ``length``,
-            non-finite values at valid steps, or an unknown track type.
+        FiMDataError: For an unreadable pickle, a missing key, a value of the wrong type (ids must be strings
+            or integers, arrays numbers), an array whose length differs from ``length``, non-finite or
+            physically impossible values at valid steps, an unknown track type, or sizes beyond the limits of
+            :mod:`~fim_env.scenes.checks`. Values at invalid steps that are not finite or beyond those
+            bounds are set to 0.
         ValueError: If ``native_rate`` is set and the current step is not a keyframe.
 
     """
@@ -92,33 +116,36 @@ def load_scenarionet(pkl: str | PathLike[str], *, native_rate: bool = False, cur
     tracks = _get(raw, "tracks", where, Mapping)
     features = _get(raw, "map_features", where, Mapping)
     length = raw.get("length")
-    if isinstance(length, bool) or not isinstance(length, int | np.integer) or length < 1:
-        raise FiMDataError(where, "length", "a positive integer number of steps", repr(length))
+    if not is_integer(length) or length < 1:
+        raise FiMDataError(where, "length", "a positive integer number of steps", describe(length))
     t = int(length)
     if not tracks:
         raise FiMDataError(where, "tracks", "at least one track", "none")
+    check_scene_size(where, "tracks", len(tracks), t)
 
     ids, types, pos, head, vel, valid, sizes = _read_tracks(tracks, t, where)
-    dataset = str(meta.get("dataset", "unknown"))
+    dataset = text(where, "metadata.dataset", meta.get("dataset", "unknown"))
     timestamps, frame_rate = _read_time(meta, t, where)
 
     sdc = meta.get("sdc_id")
-    if sdc is None or str(sdc) not in ids:
-        raise FiMDataError(where, "metadata.sdc_id", "the track id of the ego vehicle", repr(sdc))
-    ego = ids.index(str(sdc))
+    sdc_id = None if sdc is None else text(where, "metadata.sdc_id", sdc, integers=True)
+    if sdc_id is None or sdc_id not in ids:
+        raise FiMDataError(where, "metadata.sdc_id", "the track id of the ego vehicle", describe(sdc))
+    ego = ids.index(sdc_id)
 
     if current_index is None:
         current_index = meta.get("current_time_index")
         if current_index is None:
             current_index = min(round(DEFAULT_HISTORY_SECONDS * frame_rate), t - 1)
-    if isinstance(current_index, bool) or not isinstance(current_index, int | np.integer) or not 0 <= current_index < t:
-        raise FiMDataError(where, "current_index", f"a step in [0, {t})", str(current_index))
+    if not is_integer(current_index) or not 0 <= current_index < t:
+        raise FiMDataError(where, "current_index", f"a step in [0, {t})", describe(current_index))
     cur = int(current_index)
 
     targets = _targets(meta, ids, types, pos, valid, ego, cur, where)
     scene_map, dropped = _read_map(features, where)
+    scene_id = raw["id"] if "id" in raw else meta.get("scenario_id", meta.get("id", ""))
     scene = Scene(
-        scenario_id=str(raw.get("id", meta.get("scenario_id", meta.get("id", "")))),
+        scenario_id=text(where, "id", scene_id, integers=True),
         source=f"scenarionet/{dataset}",
         frame_rate=frame_rate,
         timestamps=timestamps,
@@ -134,13 +161,13 @@ def load_scenarionet(pkl: str | PathLike[str], *, native_rate: bool = False, cur
         target_indices=targets,
         map=scene_map,
         ego_index=ego,
-        city=None if meta.get("map") is None else str(meta["map"]),
+        city=None if meta.get("map") is None else text(where, "metadata.map", meta["map"]),
         source_file=where,
         metadata={
             "dataset": dataset,
-            "version": raw.get("version"),
-            "scenario_token": meta.get("scenario_token"),
-            "date": meta.get("date"),
+            "version": _plain(where, "version", raw.get("version")),
+            "scenario_token": _plain(where, "metadata.scenario_token", meta.get("scenario_token")),
+            "date": _plain(where, "metadata.date", meta.get("date")),
             "dropped_lanes": dropped,
         },
     )
@@ -215,13 +242,17 @@ def _get(mapping: Mapping, key: str, where: str, kind: type, prefix: str = "") -
     return value
 
 
+def _plain(where: str, field: str, value: Any) -> Any:
+    """``value`` if it is None, a string or a number (kept in the scene's metadata), else an error."""
+    if value is None or isinstance(value, str | bool) or is_real(value):
+        return value
+    raise FiMDataError(where, field, "a string, a number or nothing", describe(value))
+
+
 def _state_array(state: Mapping, key: str, t: int, cols: int, where: str, prefix: str) -> np.ndarray:
     """``state[key]`` as float64 ``[t, cols]`` (``cols = 0``: ``[t]``), any trailing columns beyond cut off."""
     value = _get(state, key, where, object, prefix)
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise FiMDataError(where, f"{prefix}{key}", "a numeric array", type(value).__name__) from exc
+    arr = float_array(where, f"{prefix}{key}", value, max_elements=_STATE_WIDTH * t, allow_bool=key == "valid")
     if cols == 0 and arr.ndim == 2 and arr.shape[1] == 1:
         arr = arr[:, 0]
     want = f"shape [{t}]" if cols == 0 else f"shape [{t}, >={cols}]"
@@ -233,13 +264,13 @@ def _state_array(state: Mapping, key: str, t: int, cols: int, where: str, prefix
 def _read_tracks(tracks: Mapping, t: int, where: str) -> tuple:
     ids, types, pos, head, vel, valid, size_rows = [], [], [], [], [], [], []
     for key, track in tracks.items():
-        tid = str(key)
+        tid = text(where, "tracks (a key)", key, integers=True)
         pre = f"tracks[{tid}]."
         if not isinstance(track, Mapping):
             raise FiMDataError(where, f"tracks[{tid}]", "a track dict", type(track).__name__)
         kind = track.get("type")
         if not isinstance(kind, str) or kind not in _TRACK_TYPES:
-            raise FiMDataError(where, f"{pre}type", f"one of {sorted(_TRACK_TYPES)}", repr(kind))
+            raise FiMDataError(where, f"{pre}type", f"one of {sorted(_TRACK_TYPES)}", describe(kind))
         state = _get(track, "state", where, Mapping, pre)
         sp = pre + "state."
         ids.append(tid)
@@ -261,6 +292,11 @@ def _read_tracks(tracks: Mapping, t: int, where: str) -> tuple:
             i, j = np.argwhere(bad_step)[0]
             raise FiMDataError(where, f"tracks[{ids[i]}].state.{name}", "finite values at valid steps", f"step {j}")
         arr[bad] = 0.0
+        # undefined values at invalid steps must still be harmless numbers; bad valid ones Scene.validate refuses
+        magnitude = np.hypot(arr[..., 0], arr[..., 1]) if name == "velocity" else np.abs(arr)
+        if magnitude.ndim == 3:
+            magnitude = magnitude.max(axis=-1)
+        arr[(magnitude > _INVALID_STEP_LIMITS[name]) & ~valid_a] = 0.0
     first = np.where(valid_a.any(axis=1), valid_a.argmax(axis=1), 0)
     sizes = np.stack(size_rows)[np.arange(len(ids)), first]
     sizes[~valid_a.any(axis=1)] = np.nan
@@ -272,16 +308,19 @@ def _read_time(meta: Mapping, t: int, where: str) -> tuple[np.ndarray, float]:
     ts = meta.get("ts")
     rate = meta.get("sample_rate")
     if ts is not None:
-        ts = np.asarray(ts, dtype=np.float64).reshape(-1)
+        ts = float_array(where, "metadata.ts", ts, max_elements=t).reshape(-1)
         if ts.shape != (t,) or not np.isfinite(ts).all():
             raise FiMDataError(where, "metadata.ts", f"{t} finite timestamps (length = {t})", f"shape {list(ts.shape)}")
         ts = ts - ts[0]
     if rate is None:
         if ts is None or t < 2:
             raise FiMDataError(where, "metadata.sample_rate", "seconds per step (or metadata.ts)", "missing")
-        rate = float(np.median(np.diff(ts)))
-    if not float(rate) > 0:
-        raise FiMDataError(where, "metadata.sample_rate", "a positive number of seconds per step", repr(rate))
+        if not ts[-1] > ts[0]:
+            raise FiMDataError(where, "metadata.ts", "increasing timestamps", f"{ts[0]} to {ts[-1]}")
+        # Logged timestamps jitter (Waymo's steps are 0.09995 to 0.10003 s): the rate is the nominal one.
+        return ts, nominal_frame_rate(ts)
+    if not is_real(rate) or not np.isfinite(rate) or not rate > 0:
+        raise FiMDataError(where, "metadata.sample_rate", "a positive number of seconds per step", describe(rate))
     if ts is None:
         ts = np.arange(t) * float(rate)
     return ts, 1.0 / float(rate)
@@ -289,12 +328,18 @@ def _read_time(meta: Mapping, t: int, where: str) -> tuple[np.ndarray, float]:
 
 def _targets(meta, ids, types, pos, valid, ego, cur, where) -> np.ndarray:
     ttp = meta.get("tracks_to_predict")
+    if isinstance(ttp, np.ndarray) and ttp.ndim == 1:
+        ttp = ttp.tolist()
+    if ttp is not None and not isinstance(ttp, Mapping | list | tuple):
+        raise FiMDataError(where, "metadata.tracks_to_predict", "a dict or a list of track ids", describe(ttp))
     if ttp:
-        names = [str(k) for k in (ttp.keys() if isinstance(ttp, Mapping) else ttp)]
+        field = "metadata.tracks_to_predict"
+        check_count(where, field, len(ttp), MAX_AGENTS, "track ids")
+        names = [text(where, field, k, integers=True) for k in (ttp.keys() if isinstance(ttp, Mapping) else ttp)]
         lookup = {tid: i for i, tid in enumerate(ids)}
         missing = [n for n in names if n not in lookup]
         if missing:
-            raise FiMDataError(where, "metadata.tracks_to_predict", "ids of tracks in 'tracks'", repr(missing[0]))
+            raise FiMDataError(where, "metadata.tracks_to_predict", "ids of tracks in 'tracks'", describe(missing[0]))
         return np.asarray(list(dict.fromkeys(lookup[n] for n in names)), dtype=np.int64)
     first = pos[np.arange(len(ids)), valid.argmax(axis=1)]
     reach = np.where(valid, np.linalg.norm(pos - first[:, None], axis=-1), 0.0).max(axis=1)
@@ -303,44 +348,61 @@ def _targets(meta, ids, types, pos, valid, ego, cur, where) -> np.ndarray:
     return np.concatenate([[ego], np.flatnonzero(moving)]).astype(np.int64)
 
 
-def _ids(value: Any) -> tuple[str, ...]:
+def _ids(value: Any, where: str, field: str) -> tuple[str, ...]:
     """Lane ids from a scalar, a list of ids, or Waymo-style dicts with a ``feature_id``."""
     if value is None:
         return ()
-    items = value if isinstance(value, list | tuple | np.ndarray) else [value]
-    return tuple(str(v["feature_id"] if isinstance(v, Mapping) else v) for v in items)
+    items = value.tolist() if isinstance(value, np.ndarray) and value.ndim == 1 else value
+    items = items if isinstance(items, list | tuple) else [items]
+    check_count(where, field, len(items), MAX_LANE_LINKS, "lane ids")
+    return tuple(text(where, field, v.get("feature_id") if isinstance(v, Mapping) else v, integers=True) for v in items)
 
 
-def _points(value: Any, where: str, field: str) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise FiMDataError(where, field, "an array of points [P, 2 or 3]", type(value).__name__) from exc
-    if arr.size == 0:
-        return np.zeros((0, 2))
-    if arr.ndim != 2 or arr.shape[1] < 2 or not np.isfinite(arr[:, :2]).all():
-        raise FiMDataError(where, field, "finite points of shape [P, 2 or 3]", f"shape {list(arr.shape)}")
-    return arr[:, :2]
+class _PointBudget:
+    """Reads map point lists and counts them, so that features sharing one huge polyline cannot add up to GBs."""
+
+    def __init__(self, where: str) -> None:
+        self.where = where
+        self.used = 0
+
+    def points(self, value: Any, field: str) -> np.ndarray:
+        """``value`` as ``[P, 2]`` float64 x/y (of ``[P, 2 or 3]`` points), checked and counted."""
+        rows = len(value) if isinstance(value, list | tuple) or (isinstance(value, np.ndarray) and value.ndim) else 0
+        check_count(self.where, field, rows, MAX_POLYLINE_POINTS, "points")
+        self.used += rows
+        check_count(self.where, "map_features", self.used, MAX_MAP_POINTS, "map points in all")
+        arr = float_array(self.where, field, value, max_elements=4 * MAX_POLYLINE_POINTS)
+        if arr.size == 0:
+            return np.zeros((0, 2))
+        if arr.ndim != 2 or arr.shape[1] < 2:
+            raise FiMDataError(self.where, field, "points of shape [P, 2 or 3]", f"shape {list(arr.shape)}")
+        check_points(self.where, field, arr[:, :2])
+        return arr[:, :2]
 
 
 def _read_map(features: Mapping, where: str) -> tuple[SceneMap, int]:
+    check_count(where, "map_features", len(features), MAX_MAP_FEATURES, "map features")
+    budget = _PointBudget(where)
     lanes, drivable, crosswalks, lines = [], [], [], []
     dropped = 0
     for key, feat in features.items():
-        fid = str(key)
+        fid = text(where, "map_features (a key)", key, integers=True)
         pre = f"map_features[{fid}]."
         if not isinstance(feat, Mapping):
             raise FiMDataError(where, f"map_features[{fid}]", "a map feature dict", type(feat).__name__)
-        kind = str(feat.get("type", ""))
+        kind = text(where, pre + "type", feat.get("type", ""))
         if kind.startswith("LANE_"):
-            center = _points(_get(feat, "polyline", where, object, pre), where, pre + "polyline")
-            if "polygon" in feat and len(feat["polygon"]) >= 3:
-                drivable.append(_points(feat["polygon"], where, pre + "polygon"))
+            center = budget.points(_get(feat, "polyline", where, object, pre), pre + "polyline")
+            if "polygon" in feat:
+                polygon = budget.points(feat["polygon"], pre + "polygon")
+                if len(polygon) >= 3:
+                    drivable.append(polygon)
             if len(center) < 2:
                 dropped += 1
                 continue
             sub = kind[len("LANE_") :]
-            left, right = _ids(feat.get("left_neighbor")), _ids(feat.get("right_neighbor"))
+            left = _ids(feat.get("left_neighbor"), where, pre + "left_neighbor")
+            right = _ids(feat.get("right_neighbor"), where, pre + "right_neighbor")
             lanes.append(
                 LaneSegment(
                     lane_id=fid,
@@ -348,16 +410,16 @@ def _read_map(features: Mapping, where: str) -> tuple[SceneMap, int]:
                     lane_type=_LANE_TYPES.get(sub, sub),
                     left_neighbor=left[0] if left else None,
                     right_neighbor=right[0] if right else None,
-                    predecessors=_ids(feat.get("entry_lanes")),
-                    successors=_ids(feat.get("exit_lanes")),
+                    predecessors=_ids(feat.get("entry_lanes"), where, pre + "entry_lanes"),
+                    successors=_ids(feat.get("exit_lanes"), where, pre + "exit_lanes"),
                 )
             )
         elif kind.startswith(("ROAD_LINE_", "ROAD_EDGE_")):
-            line = _points(_get(feat, "polyline", where, object, pre), where, pre + "polyline")
+            line = budget.points(_get(feat, "polyline", where, object, pre), pre + "polyline")
             if len(line):
                 lines.append(line)
         elif kind in ("CROSSWALK", "DRIVEWAY") and "polygon" in feat:
-            poly = _points(feat["polygon"], where, pre + "polygon")
+            poly = budget.points(feat["polygon"], pre + "polygon")
             if len(poly) >= 3:
                 (crosswalks if kind == "CROSSWALK" else drivable).append(poly)
     return SceneMap(tuple(lanes), tuple(drivable), tuple(crosswalks), tuple(lines)), dropped

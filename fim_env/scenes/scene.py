@@ -14,6 +14,15 @@ import numpy as np
 
 from fim_env.errors import FiMDataError
 from fim_env.scenes.agent_types import NUM_AGENT_TYPES, AgentType
+from fim_env.scenes.checks import (
+    MAX_COORDINATE,
+    check_kinematics,
+    check_points,
+    check_sizes,
+    check_time_axis,
+    describe,
+    is_integer,
+)
 
 
 @dataclass(frozen=True)
@@ -78,7 +87,8 @@ class Scene:
         current_index: Index of the current (last observed) step; history is ``[: current_index + 1]``.
         track_ids: ``[N]`` str track identifiers.
         agent_types: ``[N]`` int8 :class:`AgentType` values.
-        positions: ``[N, T, 2]`` float64 metres; undefined (any finite value, usually 0) where not ``valid``.
+        positions: ``[N, T, 2]`` float64 metres; undefined where not ``valid`` (any finite value within the bounds
+            of :mod:`.checks`, usually 0).
         headings: ``[N, T]`` float64 radians, counter-clockwise from +x.
         velocities: ``[N, T, 2]`` float64 m/s.
         valid: ``[N, T]`` bool, whether the agent was observed at the step.
@@ -209,7 +219,7 @@ class Scene:
         return self.source_file or f"scene {self.scenario_id}"
 
     def validate(self) -> None:
-        """Check shapes, dtypes and values.
+        """Check shapes, dtypes and values, the latter against the physical bounds of :mod:`.checks`.
 
         Raises:
             FiMDataError: Naming the field and what was expected.
@@ -236,24 +246,24 @@ class Scene:
                 raise FiMDataError(where, name, f"an array of shape {list(shape)}", _shape(value))
         if self.valid.dtype != np.bool_:
             raise FiMDataError(where, "valid", "dtype bool", str(self.valid.dtype))
+        if self.track_ids.dtype.kind != "U":
+            raise FiMDataError(where, "track_ids", "an array of strings", f"dtype {self.track_ids.dtype}")
+        for name in ("timestamps", "positions", "headings", "velocities", "sizes"):
+            if getattr(self, name).dtype.kind not in "iuf":
+                raise FiMDataError(where, name, "a numeric array", f"dtype {getattr(self, name).dtype}")
+        for name in ("agent_types", "target_indices"):
+            if getattr(self, name).dtype.kind not in "iu":
+                raise FiMDataError(where, name, "an integer array", f"dtype {getattr(self, name).dtype}")
         if self.agent_types.size and (self.agent_types.min() < 0 or self.agent_types.max() >= NUM_AGENT_TYPES):
             raise FiMDataError(where, "agent_types", f"AgentType values in [0, {NUM_AGENT_TYPES})")
-        for name in ("positions", "headings", "velocities"):
-            value = getattr(self, name)
-            bad = ~np.isfinite(value)
-            if value.ndim == 3:
-                bad = bad.any(axis=-1)
-            bad &= self.valid
-            if bad.any():
-                i, j = np.argwhere(bad)[0]
-                raise FiMDataError(
-                    where,
-                    name,
-                    "finite values at valid steps",
-                    f"{value[i, j]} for track {self.track_ids[i]} at step {j}",
-                )
+        check_kinematics(where, self.track_ids, self.valid, self.positions, self.headings, self.velocities)
+        check_sizes(where, self.track_ids, self.sizes)
+        for name in ("current_index", "focal_index"):
+            if not is_integer(getattr(self, name)):
+                raise FiMDataError(where, name, "an integer index", describe(getattr(self, name)))
         if not 0 <= self.current_index < t:
             raise FiMDataError(where, "current_index", f"an index in [0, {t})", str(self.current_index))
+        check_time_axis(where, self.timestamps, self.frame_rate)
         if t > 1 and not np.all(np.diff(self.timestamps) > 0):
             raise FiMDataError(where, "timestamps", "strictly increasing times")
         if not 0 <= self.focal_index < n:
@@ -261,16 +271,48 @@ class Scene:
         tgt = self.target_indices
         if tgt.ndim != 1 or tgt.size == 0 or tgt[0] != self.focal_index or tgt.min() < 0 or tgt.max() >= n:
             raise FiMDataError(where, "target_indices", "agent indices with the focal agent first", str(tgt))
-        if self.ego_index is not None and not 0 <= self.ego_index < n:
-            raise FiMDataError(where, "ego_index", f"an agent index in [0, {n})", str(self.ego_index))
-        if not self.frame_rate > 0:
-            raise FiMDataError(where, "frame_rate", "a positive number of steps per second", str(self.frame_rate))
+        if self.ego_index is not None and (not is_integer(self.ego_index) or not 0 <= self.ego_index < n):
+            raise FiMDataError(where, "ego_index", f"an agent index in [0, {n}) or None", describe(self.ego_index))
+        self._validate_map(where)
+
+    def _validate_map(self, where: str) -> None:
+        """Check every map polyline and polygon: numeric ``[P, 2]`` arrays of finite, bounded coordinates."""
+        arrays = []
         for lane in self.map.lanes:
             c = lane.centerline
-            if c.ndim != 2 or c.shape[0] < 2 or c.shape[1] != 2 or not np.isfinite(c).all():
+            if not isinstance(c, np.ndarray) or c.ndim != 2 or c.shape[0] < 2 or c.shape[1] != 2:
                 raise FiMDataError(
                     where, f"lane {lane.lane_id}.centerline", "finite points of shape [P>=2, 2]", _shape(c)
                 )
+            arrays.append(c)
+            for side in (lane.left_boundary, lane.right_boundary):
+                if side is not None:
+                    arrays.append(side)
+        for group in ("drivable_areas", "crosswalks", "road_lines"):
+            arrays.extend(getattr(self.map, group))
+        if not arrays:
+            return
+        try:  # all at once in the usual case (a scene is validated again by every window and subsample)
+            points = np.concatenate(arrays)
+            fine = points.ndim == 2 and points.shape[1] == 2 and points.dtype.kind in "iuf"
+            fine = fine and all(type(a) is np.ndarray for a in arrays)
+            fine = fine and bool((np.abs(points) <= MAX_COORDINATE).all())
+        except (ValueError, TypeError):
+            fine = False
+        if not fine:
+            self._validate_map_arrays(where)
+
+    def _validate_map_arrays(self, where: str) -> None:
+        """Check the map arrays one by one, naming the first bad one."""
+        named = []
+        for lane in self.map.lanes:
+            for side in ("centerline", "left_boundary", "right_boundary"):
+                if getattr(lane, side) is not None:
+                    named.append((f"lane {lane.lane_id}.{side}", getattr(lane, side)))
+        for group in ("drivable_areas", "crosswalks", "road_lines"):
+            named.extend((f"map.{group}[{k}]", poly) for k, poly in enumerate(getattr(self.map, group)))
+        for name, points in named:
+            check_points(where, name, points, min_points=0)
 
     def require_target_present(self, index: int) -> None:
         """Raise unless agent ``index`` is observed at the current step.

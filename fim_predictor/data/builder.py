@@ -9,16 +9,23 @@ Layout of ``out/``::
 Units (files or simulator episodes) are planned up front and cut into shards of ``units_per_shard``. A
 worker builds a whole shard, writes the arrays to a temporary file and renames it, then writes the record
 the same way: a shard counts as done only once its record exists, so a run killed at any point resumes by
-rebuilding exactly the shards without a record. Bad scenes are skipped and counted by reason.
+rebuilding exactly the shards without a record. Bad scenes are skipped and counted by reason, and so are
+samples that are not finite or hold values no real scene has (:func:`sample_problem`): a finite but absurd
+input (a position of 1e300) must not turn into a sample of ``inf``.
+
+Worker processes end with the building process: each watches its parent and exits once it is gone (e.g. after
+a ``kill -9``), so no orphan goes on writing shards into a folder that a later run resumes.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -30,8 +37,15 @@ from fim_env.errors import FiMDataError
 from fim_env.grid import GridSpec
 from fim_env.sample import SampleConfig, TargetSample, build_sample
 from fim_predictor.data.sources import SourceOptions, plan_units, unit_scenes
+from fim_predictor.submissions._io import atomic_write, write_error
 
 FORMAT_VERSION = 1
+
+MAX_ABS_VALUE = 1e5
+"""Largest magnitude a sample's float (metres from the target, m/s, radians) may have. No sensor or simulator
+sees 100 km from its agent, so a larger value comes from a corrupt input and would swamp any model."""
+
+_WATCH_SECONDS = 0.2  # how often a worker checks that the building process is still alive
 
 
 @dataclass
@@ -98,14 +112,25 @@ def build_dataset(
         The summary, also written to ``out/index.json``.
 
     Raises:
-        ValueError: If ``out`` holds a build with other options or config, or there are no units.
+        ValueError: If ``out`` is a file or holds a build with other options or config, a count is not a positive
+            integer, or there are no units.
+        OSError: If ``out`` cannot be written (disk full, read-only); the message names the file.
+        RuntimeError: If a worker process died (e.g. killed); rerunning resumes the build.
     """
     start = time.perf_counter()
+    for name, value in (("units_per_shard", units_per_shard), ("workers", workers), ("limit", limit)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
     out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"output folder {out_dir} is a file; expected a folder (new or holding a build)")
     shard_dir = out_dir / "shards"
-    shard_dir.mkdir(parents=True, exist_ok=True)
-    for stale in shard_dir.glob(".*.tmp"):  # left by a killed run
-        stale.unlink()
+    try:
+        shard_dir.mkdir(parents=True, exist_ok=True)
+        for stale in [*shard_dir.glob(".*.tmp"), *out_dir.glob(".*.tmp")]:  # left by a killed run
+            stale.unlink()
+    except OSError as error:
+        raise write_error(shard_dir, error) from error
     units = plan_units(options)[:limit]
     if not units:
         raise ValueError(f"no input units found for source {options.source!r} in {list(options.inputs)}")
@@ -135,13 +160,22 @@ def build_dataset(
             _write_index(out_dir, header, names, records, complete=False)
             bar.update()
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        context = get_context("spawn")
+        with ProcessPoolExecutor(workers, context, initializer=_end_with_parent, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(build_shard, options, config, shard_dir, name, plan) for name, plan in todo]
-            for future in as_completed(futures):
-                record = future.result()
-                records[record.name] = record
-                _write_index(out_dir, header, names, records, complete=False)
-                bar.update()
+            try:
+                for future in as_completed(futures):
+                    record = future.result()
+                    records[record.name] = record
+                    _write_index(out_dir, header, names, records, complete=False)
+                    bar.update()
+            except BrokenProcessPool as error:
+                raise RuntimeError(
+                    f"a builder worker process died ({error}); rerun the same command to resume the build"
+                ) from error
+            finally:  # after an error, the queued shards are not built (the pool would wait for all of them)
+                for future in futures:
+                    future.cancel()
     bar.close()
     index = _write_index(out_dir, header, names, records, complete=True)
     return BuildSummary(
@@ -156,15 +190,55 @@ def build_dataset(
     )
 
 
+def _end_with_parent(parent: int) -> None:
+    """Worker initializer: end this process as soon as the building process ``parent`` is gone.
+
+    A pool worker notices a dead parent only when it asks for its next task, so a killed builder's workers would
+    go on building and writing shards for nobody. An orphan is re-parented, which changes ``os.getppid()`` (POSIX;
+    where it does not, the worker behaves as without the watchdog).
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(_WATCH_SECONDS)
+        os._exit(1)  # a half-written temporary file is removed by the next run
+
+    threading.Thread(target=watch, name="fim-builder-parent-watch", daemon=True).start()
+
+
+def sample_problem(sample: TargetSample) -> str | None:
+    """Why a sample must not be used, or None for a usable one.
+
+    Every float array must be finite, and all but ``origin`` (global coordinates, which may be large) within
+    :data:`MAX_ABS_VALUE`.
+
+    Returns:
+        ``"non-finite <field>"``, ``"<field> beyond <MAX_ABS_VALUE>"`` or None.
+    """
+    for name in TargetSample.field_names():
+        value = np.asarray(getattr(sample, name))
+        if value.dtype.kind != "f" or value.size == 0:
+            continue
+        if not np.isfinite(value).all():
+            return f"non-finite {name}"
+        if name != "origin" and float(np.abs(value).max()) > MAX_ABS_VALUE:
+            return f"{name} beyond {MAX_ABS_VALUE:g}"
+    return None
+
+
 def build_shard(
     options: SourceOptions, config: SampleConfig, shard_dir: Path, name: str, units: list[dict]
 ) -> ShardRecord:
-    """Build one shard and write it atomically; bad units and samples are skipped and counted."""
+    """Build one shard and write it atomically; bad units and samples are skipped and counted.
+
+    Raises:
+        OSError: If the shard cannot be written; the message names the file.
+    """
     samples: list[TargetSample] = []
     skipped: Counter[str] = Counter()
     examples: list[str] = []
 
-    def skip(reason: str, error: Exception) -> None:
+    def skip(reason: str, error: Exception | str) -> None:
         skipped[reason] += 1
         if len(examples) < 10:
             examples.append(str(error))
@@ -174,15 +248,25 @@ def build_shard(
             for scene, targets in unit_scenes(options, unit):
                 for target in targets:
                     try:
-                        samples.append(build_sample(scene, int(target), config))
+                        # absurd inputs overflow here; sample_problem names them, numpy's warning would only be noise
+                        with np.errstate(over="ignore", invalid="ignore"):
+                            sample = build_sample(scene, int(target), config)
                     except FiMDataError as error:
                         skip(f"sample: {error.field}", error)
+                        continue
+                    problem = sample_problem(sample)
+                    if problem is not None:
+                        where = scene.source_file or f"scene {scene.scenario_id}"
+                        skip(f"sample: {problem}", f"{where}: track {sample.track_id}: {problem}")
+                        continue
+                    samples.append(sample)
         except FiMDataError as error:
             skip(f"scene: {error.field}", error)
         except Exception as error:  # noqa: BLE001 - a batch job counts what it cannot read, never aborts
             skip(f"scene: {type(error).__name__}", error)
     if samples:
-        _atomic_savez(shard_dir / f"{name}.npz", stack_samples(samples))
+        arrays = stack_samples(samples)
+        atomic_write(shard_dir / f"{name}.npz", lambda tmp: _savez(tmp, arrays))
     record = ShardRecord(name=name, samples=len(samples), units=len(units), skipped=dict(skipped), examples=examples)
     _atomic_write_text(shard_dir / f"{name}.json", json.dumps(asdict(record), indent=1))
     return record
@@ -197,9 +281,11 @@ def _check_resume(index_path: Path, header: dict) -> None:
     if not index_path.exists():
         return
     try:
-        stored = json.loads(index_path.read_text())
-    except json.JSONDecodeError as error:
+        stored = json.loads(index_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError) as error:  # ValueError: bad JSON or UTF-8
         raise ValueError(f"{index_path}: unreadable index ({error}); remove the folder to rebuild") from error
+    if not isinstance(stored, dict):
+        raise ValueError(f"{index_path}: unreadable index (not a JSON object); remove the folder to rebuild")
     for key, value in header.items():
         if json.loads(json.dumps(value)) != stored.get(key):
             raise ValueError(
@@ -211,9 +297,12 @@ def _read_record(path: Path) -> ShardRecord | None:
     if not path.exists():
         return None
     try:
-        return ShardRecord(**json.loads(path.read_text()))
-    except (json.JSONDecodeError, TypeError):
+        record = ShardRecord(**json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, ValueError, TypeError, RecursionError):
         return None  # a damaged record means the shard is rebuilt
+    counts = (record.samples, record.units, *record.skipped.values()) if isinstance(record.skipped, dict) else (-1,)
+    whole = all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts)
+    return record if whole and record.name == path.stem else None
 
 
 def _write_index(
@@ -237,15 +326,9 @@ def _write_index(
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
-def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as handle:
+def _savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with open(path, "wb") as handle:  # a handle: given a path, np.savez would append ".npz" to the temporary name
         np.savez(handle, **arrays)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -13,7 +14,38 @@ from fim_predictor.data.builder import build_dataset
 from fim_predictor.data.presets import PRESETS, preset
 from fim_predictor.data.sources import SOURCES, SourceOptions
 
-_DEFAULT_PRESET = {"av2": "av2", "scenarionet": "nuscenes", "highway": "highway"}
+# The new real-data sources take the preset of the same rate and nearest horizons (Waymo: 10 Hz, 1.1 s + 8 s;
+# INTERACTION and CommonRoad/NGSIM: 10 Hz, 1 s + 3 s or more); --preset and the step options override it.
+_DEFAULT_PRESET = {
+    "av2": "av2",
+    "scenarionet": "nuscenes",
+    "highway": "highway",
+    "waymo": "av2",
+    "interaction": "highway",
+    "commonroad": "highway",
+}
+
+
+def _positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def _grid(values: list[float]) -> GridSpec:
+    """The ``--grid H W RES`` grid: whole cell counts >= 1 and a finite resolution > 0."""
+    h, w, res = values
+    for name, value in (("H", h), ("W", w)):
+        if not (math.isfinite(value) and value == int(value) and value >= 1):
+            raise ValueError(f"--grid {name} must be a whole number of cells >= 1, got {value:g}")
+    if not (math.isfinite(res) and res > 0):
+        raise ValueError(f"--grid RES must be a finite number of metres per cell > 0, got {res:g}")
+    return GridSpec(height=int(h), width=int(w), resolution=res)
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -23,7 +55,7 @@ def make_parser() -> argparse.ArgumentParser:
 
     build = sub.add_parser("build", help="build a dataset into shards (resumable)")
     build.add_argument("--source", choices=SOURCES, required=True)
-    build.add_argument("--input", nargs="*", default=[], help="files or folders (av2, scenarionet)")
+    build.add_argument("--input", nargs="*", default=[], help="files or folders (all sources but highway)")
     build.add_argument("--out", required=True, help="output folder; an unfinished build there is resumed")
     build.add_argument("--preset", choices=sorted(PRESETS), help="sample settings (default: by source)")
     build.add_argument("--targets", choices=("focal", "all"), default="focal")
@@ -37,9 +69,9 @@ def make_parser() -> argparse.ArgumentParser:
     build.add_argument("--demo-future-steps", type=int, help="future steps the demo path uses (GRT-S/M/L)")
     build.add_argument("--grid", nargs=3, type=float, metavar=("H", "W", "RES"), help="grid cells and metres/cell")
     build.add_argument("--plan-horizon", type=int)
-    build.add_argument("--units-per-shard", type=int, default=16)
-    build.add_argument("--workers", type=int, default=1)
-    build.add_argument("--limit", type=int, help="use only the first N units")
+    build.add_argument("--units-per-shard", type=_positive_int, default=16)
+    build.add_argument("--workers", type=_positive_int, default=1)
+    build.add_argument("--limit", type=_positive_int, help="use only the first N units")
     build.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     info = sub.add_parser("info", help="summarise a built dataset")
@@ -48,7 +80,7 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the exit status."""
+    """Run the CLI; returns the exit status (0 ok, 2 bad input, 1 a build that failed or holds no samples)."""
     args = make_parser().parse_args(argv)
     if args.command == "info":
         return _info(Path(args.root))
@@ -60,10 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     }
     if args.future_steps is not None and args.long_future_steps is None:
         overrides["long_future_steps"] = max(args.future_steps, config.long_future_steps)
-    if args.grid is not None:
-        h, w, res = args.grid
-        overrides["grid"] = GridSpec(height=int(h), width=int(w), resolution=res)
     try:
+        if args.grid is not None:
+            overrides["grid"] = _grid(args.grid)
         config = replace(config, **overrides)
         options = SourceOptions(
             source=args.source,
@@ -86,16 +117,32 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except (OSError, RuntimeError) as error:  # disk full, read-only output, a worker killed
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     print(json.dumps(asdict(summary), indent=1))
+    if summary.samples == 0:
+        print(
+            f"error: the build in {summary.out} holds no samples (skipped: {summary.skipped or 'nothing'}; the "
+            "shards/*.json records give examples)",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 
 def _info(root: Path) -> int:
     index_path = root / "index.json"
-    if not index_path.exists():
+    if not index_path.is_file():
         print(f"error: {index_path} does not exist (not a built dataset)", file=sys.stderr)
         return 2
-    index = json.loads(index_path.read_text())
+    try:
+        index = json.loads(index_path.read_text(encoding="utf-8"))
+        source = index["options"]["source"]
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as error:  # ValueError: bad JSON or UTF-8
+        reason = f"missing key {error}" if isinstance(error, KeyError) else str(error)
+        print(f"error: {index_path} is not a readable build index ({reason}); rebuild the folder", file=sys.stderr)
+        return 2
     keys = ("complete", "units", "shards_done", "shards_planned", "samples", "skipped")
-    print(json.dumps({k: index.get(k) for k in keys} | {"source": index["options"]["source"]}, indent=1))
+    print(json.dumps({k: index.get(k) for k in keys} | {"source": source}, indent=1))
     return 0

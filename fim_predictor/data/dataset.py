@@ -30,7 +30,8 @@ class ShardDataset(Dataset[TargetSample]):
         cache_shards: Shards kept in memory per process.
 
     Raises:
-        FiMDataError: If the index is missing, unreadable, incomplete or of another format version.
+        FiMDataError: If the index is missing, unreadable, incomplete or of another format version; when a sample
+            is read, if its shard is missing, truncated or damaged (naming the shard).
     """
 
     def __init__(self, root: str | Path, *, shards: list[int] | None = None, cache_shards: int = 4) -> None:
@@ -41,18 +42,27 @@ class ShardDataset(Dataset[TargetSample]):
                 index_path, "index.json", "a dataset folder made by `python -m fim_predictor.data build`"
             )
         try:
-            index = json.loads(index_path.read_text())
-        except json.JSONDecodeError as error:
+            index = json.loads(index_path.read_text(encoding="utf-8"))
+        except (OSError, ValueError, RecursionError) as error:  # ValueError: bad JSON or UTF-8
             raise FiMDataError(index_path, "index.json", "valid JSON", str(error)) from error
+        if not isinstance(index, dict):
+            raise FiMDataError(index_path, "index.json", "a JSON object", type(index).__name__)
         if index.get("format_version") != FORMAT_VERSION:
             raise FiMDataError(index_path, "format_version", str(FORMAT_VERSION), str(index.get("format_version")))
         if not index.get("complete", False):
             raise FiMDataError(index_path, "complete", "a finished build (rerun the build command to resume it)")
         self.index = index
-        self.config: SampleConfig = config_from_dict(index["sample_config"])
-        entries = index["shards"]
-        self.shard_names = [entries[k]["name"] for k in (shards if shards is not None else range(len(entries)))]
-        sizes = [entries[k]["samples"] for k in (shards if shards is not None else range(len(entries)))]
+        try:
+            self.config: SampleConfig = config_from_dict(index["sample_config"])
+            entries = index["shards"]
+            chosen = [entries[k] for k in (shards if shards is not None else range(len(entries)))]
+            self.shard_names = [str(entry["name"]) for entry in chosen]
+            sizes = [entry["samples"] for entry in chosen]
+        except (KeyError, TypeError, ValueError, IndexError) as error:
+            found = f"{type(error).__name__}: {error}"
+            raise FiMDataError(index_path, "index.json", "the index a build writes", found) from error
+        if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in sizes):
+            raise FiMDataError(index_path, "shards", "sample counts that are integers >= 0", str(sizes[:5]))
         self._offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._cache_size = max(1, cache_shards)
@@ -61,24 +71,40 @@ class ShardDataset(Dataset[TargetSample]):
         return int(self._offsets[-1])
 
     def __getitem__(self, index: int) -> TargetSample:
+        shard, local = self._position(index)
+        arrays = self._shard(shard)
+        return TargetSample(**{name: arrays[name][local] for name in TargetSample.field_names()})
+
+    def locate(self, index: int) -> str:
+        """Where sample ``index`` is stored, for messages: ``"<root>/shards/shard_00003.npz sample 5"``."""
+        shard, local = self._position(index)
+        return f"{self._shard_path(shard)} sample {local}"
+
+    def _position(self, index: int) -> tuple[int, int]:
         if not -len(self) <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} samples")
         index = index % len(self)
         shard = int(np.searchsorted(self._offsets, index, side="right") - 1)
-        arrays = self._shard(shard)
-        local = index - int(self._offsets[shard])
-        return TargetSample(**{name: arrays[name][local] for name in TargetSample.field_names()})
+        return shard, index - int(self._offsets[shard])
+
+    def _shard_path(self, k: int) -> Path:
+        return self.root / "shards" / f"{self.shard_names[k]}.npz"
 
     def _shard(self, k: int) -> dict[str, np.ndarray]:
         if k in self._cache:
             self._cache.move_to_end(k)
             return self._cache[k]
-        path = self.root / "shards" / f"{self.shard_names[k]}.npz"
+        path = self._shard_path(k)
         try:
             with np.load(path, allow_pickle=False) as data:
                 arrays = {name: data[name] for name in TargetSample.field_names()}
-        except (OSError, KeyError, ValueError) as error:
-            raise FiMDataError(path, "shard", "a readable shard with every sample field", str(error)) from error
+        except Exception as error:  # noqa: BLE001 - zipfile, zlib and the npy header parser each raise their own
+            found = f"{type(error).__name__}: {error}"
+            raise FiMDataError(path, "shard", "a readable shard with every sample field (rebuild it)", found) from error
+        expected = int(self._offsets[k + 1] - self._offsets[k])
+        short = [name for name, array in arrays.items() if array.ndim == 0 or len(array) != expected]
+        if short:
+            raise FiMDataError(path, short[0], f"{expected} samples, as index.json says (rebuild the shard)")
         self._cache[k] = arrays
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)

@@ -6,6 +6,8 @@ front, handed to worker processes and recomputed identically on resume.
 
 from __future__ import annotations
 
+import math
+import re
 from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -15,8 +17,15 @@ import numpy as np
 
 from fim_env.scenes.scene import Scene
 
-SOURCES = ("av2", "scenarionet", "highway")
+SOURCES = ("av2", "scenarionet", "highway", "waymo", "interaction", "commonroad")
 _SCENARIONET_INDEX_FILES = {"dataset_summary.pkl", "dataset_mapping.pkl"}
+_PATTERNS = {
+    "av2": "scenario_*.parquet",
+    "scenarionet": "*.pkl",
+    "waymo": "*.tfrecord*",
+    "interaction": "*.csv",
+    "commonroad": "*.xml",
+}
 
 
 @dataclass(frozen=True)
@@ -25,7 +34,7 @@ class SourceOptions:
 
     Attributes:
         source: One of :data:`SOURCES`.
-        inputs: Files or folders to search (av2, scenarionet).
+        inputs: Files or folders to search (every source but highway).
         targets: ``"focal"`` (the focal agent only) or ``"all"`` (every agent the source marks for prediction).
         env_ids: highway-env ids to generate from (highway).
         episodes: Episodes per env id (highway).
@@ -61,11 +70,19 @@ class SourceOptions:
                     f"got {list(counts)}"
                 )
             object.__setattr__(self, "env_episodes", tuple(int(c) for c in counts))
+        if self.source == "highway":
+            seconds = self.episode_seconds
+            if isinstance(seconds, bool) or not isinstance(seconds, int | float) or not 0 < seconds < math.inf:
+                raise ValueError(f"episode_seconds must be a positive, finite number of seconds, got {seconds!r}")
+            if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) or self.episodes < 0:
+                raise ValueError(f"episodes must be an integer >= 0, got {self.episodes!r}")
         if self.highway is not None:
             unknown = sorted(set(self.highway) - {"*", *self.env_ids})
             if unknown:
                 raise ValueError(f"highway overrides name env ids {unknown} that are not in env_ids or '*'")
-            for env_id in self.env_ids:  # fail now, naming the field, rather than in a worker
+        if self.source == "highway" or self.highway is not None:
+            # fail now, naming the field, rather than skip every unit in a worker and build 0 samples
+            for env_id in self.env_ids:
                 highway_config(self, env_id, self.episode_seconds)
 
     def as_dict(self) -> dict[str, Any]:
@@ -112,7 +129,8 @@ def highway_config(options: SourceOptions, env_id: str, episode_seconds: float) 
     try:
         return HighwayConfig(env_id=env_id, **values)
     except (TypeError, ValueError) as error:
-        raise ValueError(f"highway overrides for {env_id}: {error}") from error
+        what = "highway overrides for" if overrides else "highway settings of"
+        raise ValueError(f"{what} {env_id}: {error}") from error
 
 
 def plan_units(options: SourceOptions) -> list[dict]:
@@ -134,15 +152,32 @@ def plan_units(options: SourceOptions) -> list[dict]:
                 )
             )
         return units
-    pattern = "scenario_*.parquet" if options.source == "av2" else "*.pkl"
     files: list[Path] = []
     for item in options.inputs:
         path = Path(item)
         if path.is_dir():
-            files.extend(p for p in path.rglob(pattern) if p.name not in _SCENARIONET_INDEX_FILES)
+            files.extend(p for p in path.rglob(_PATTERNS[options.source]) if _is_unit(options.source, p))
         else:
             files.append(path)  # a missing file becomes a counted skip, not a crash
     return [{"path": str(p)} for p in sorted(set(files))]
+
+
+def _is_unit(source: str, path: Path) -> bool:
+    """Whether a file found in an input folder is a unit of ``source``."""
+    if source == "scenarionet":
+        return path.name not in _SCENARIONET_INDEX_FILES
+    if source == "waymo":
+        from fim_env.scenes.loader import scene_suffix
+
+        return path.is_file() and scene_suffix(path) == ".tfrecord"
+    if source == "interaction":
+        from fim_env.scenes.loader import is_interaction_csv
+
+        # load_interaction reads a recording's pedestrian file together with its vehicle file
+        match = re.fullmatch(r"pedestrian_tracks_(\d+)\.csv", path.name)
+        merged = match is not None and path.with_name(f"vehicle_tracks_{match.group(1)}.csv").is_file()
+        return not merged and is_interaction_csv(path)
+    return True
 
 
 def unit_scenes(options: SourceOptions, unit: dict) -> Iterator[tuple[Scene, np.ndarray]]:
@@ -162,6 +197,21 @@ def unit_scenes(options: SourceOptions, unit: dict) -> Iterator[tuple[Scene, np.
                 yield window, targets if options.targets == "all" else targets[:1]
         else:
             yield scene, _targets(scene, options)
+    elif options.source == "waymo":
+        from fim_env.scenes.womd import iter_womd
+
+        for scene in iter_womd(unit["path"]):
+            yield scene, _targets(scene, options)
+    elif options.source == "interaction":
+        from fim_env.scenes.interaction import load_interaction
+
+        for window in load_interaction(unit["path"]):
+            yield window, _targets(window, options)
+    elif options.source == "commonroad":
+        from fim_env.scenes.commonroad import load_commonroad
+
+        scene = load_commonroad(unit["path"])
+        yield scene, _targets(scene, options)
     else:
         from fim_env.scenes.highway import generate_scenes
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import math
 import os
@@ -11,7 +13,38 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_write_json", "check_predictions", "jsonable"]
+__all__ = ["atomic_write", "atomic_write_json", "check_output_file", "check_predictions", "jsonable", "write_error"]
+
+
+def check_output_file(path: str | os.PathLike[str], what: str) -> Path:
+    """``path`` as a :class:`Path`, checked to be usable as an output *file* before any work is done.
+
+    Args:
+        path: Where a file will be written.
+        what: How the user named it (e.g. ``"--out"``), for the message.
+
+    Raises:
+        IsADirectoryError: If ``path`` is an existing directory.
+        NotADirectoryError: If a parent of ``path`` is an existing file.
+    """
+    target = Path(path)
+    if target.is_dir():
+        raise IsADirectoryError(errno.EISDIR, f"{what} {target} is a directory; expected a file path")
+    for parent in target.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise NotADirectoryError(errno.ENOTDIR, f"{what} {target}: {parent} is a file, not a folder")
+            break
+    return target
+
+
+def write_error(target: str | os.PathLike[str], error: OSError) -> OSError:
+    """An :class:`OSError` like ``error`` (same errno, so the same subclass) whose message names ``target``.
+
+    The bare errno message (``No space left on device``) names no file, and the CLIs print the message as it is.
+    """
+    message = f"could not write {target} ({error.strerror or error})"
+    return OSError(error.errno, message) if error.errno is not None else OSError(message)
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> Path:
@@ -25,17 +58,24 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) ->
 
     Returns:
         The target path.
+
+    Raises:
+        OSError: If the file cannot be written (disk full, read-only or missing permissions, ``path`` a directory);
+            the message names ``path``, and the subclass follows the errno (e.g. :class:`PermissionError`).
     """
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
+    target = check_output_file(path, "output")
     tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
     try:
+        target.parent.mkdir(parents=True, exist_ok=True)
         write(tmp)
         with open(tmp, "rb+") as handle:
             os.fsync(handle.fileno())
         os.replace(tmp, target)
+    except OSError as error:
+        raise write_error(target, error) from error
     finally:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # a cleanup failure must not hide the write error
+            tmp.unlink(missing_ok=True)
     return target
 
 
