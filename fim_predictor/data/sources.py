@@ -7,7 +7,6 @@ front, handed to worker processes and recomputed identically on resume.
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -18,7 +17,6 @@ import numpy as np
 from fim_env.scenes.scene import Scene
 
 SOURCES = ("av2", "scenarionet", "highway", "waymo", "interaction", "commonroad")
-_SCENARIONET_INDEX_FILES = {"dataset_summary.pkl", "dataset_mapping.pkl"}
 _PATTERNS = {
     "av2": "scenario_*.parquet",
     "scenarionet": "*.pkl",
@@ -163,21 +161,12 @@ def plan_units(options: SourceOptions) -> list[dict]:
 
 
 def _is_unit(source: str, path: Path) -> bool:
-    """Whether a file found in an input folder is a unit of ``source``."""
-    if source == "scenarionet":
-        return path.name not in _SCENARIONET_INDEX_FILES
-    if source == "waymo":
-        from fim_env.scenes.loader import scene_suffix
+    """Whether a file found in an input folder is a unit of ``source`` (the folder-scan rules of the loader)."""
+    from fim_env.scenes.loader import is_interaction_csv, is_scene_file
 
-        return path.is_file() and scene_suffix(path) == ".tfrecord"
-    if source == "interaction":
-        from fim_env.scenes.loader import is_interaction_csv
-
-        # load_interaction reads a recording's pedestrian file together with its vehicle file
-        match = re.fullmatch(r"pedestrian_tracks_(\d+)\.csv", path.name)
-        merged = match is not None and path.with_name(f"vehicle_tracks_{match.group(1)}.csv").is_file()
-        return not merged and is_interaction_csv(path)
-    return True
+    if not path.is_file() or not is_scene_file(path):
+        return False
+    return is_interaction_csv(path) if source == "interaction" else True
 
 
 def unit_scenes(options: SourceOptions, unit: dict) -> Iterator[tuple[Scene, np.ndarray]]:
