@@ -213,7 +213,7 @@ def test_unusable_samples_are_skipped_counted_and_named(setup, capsys, tmp_path)
     assert code == 1 and "none of the 5 samples is usable" in err
 
 
-@pytest.mark.parametrize("damage", ["truncate", "header", "rows"])
+@pytest.mark.parametrize("damage", ["truncate", "header", "rows", "shape"])
 def test_damaged_shard_is_a_clean_error(setup, capsys, tmp_path, damage):
     root, ckpt = setup
     split = _copy_split(root, tmp_path)
@@ -225,10 +225,19 @@ def test_damaged_shard_is_a_clean_error(setup, capsys, tmp_path, damage):
         start = raw.index(b"\x93NUMPY")
         raw[start + 10 : start + 40] = b"\xff" * 30
         shard.write_bytes(bytes(raw))
+    elif damage == "shape":  # a header declaring an array of 16e18 elements: refused before numpy allocates it
+        start = raw.index(b"'shape': (", raw.index(b"agent_features.npy"))  # a large member: no CRC check yet
+        end = raw.index(b"\n", start)
+        huge = b"'shape': (4000000000, 4000000000), }".ljust(end - start, b" ")
+        assert len(huge) == end - start
+        raw[start:end] = huge
+        shard.write_bytes(bytes(raw))
     else:  # a whole file, but with fewer samples than index.json says
         _edit_shard(split, lambda arrays: arrays.update({k: v[:2] for k, v in arrays.items()}))
     code, _, err = run(capsys, "--checkpoint", ckpt, "--data", split)
     assert code == 1 and str(shard) in err and "rebuild" in err and "Traceback" not in err
+    if damage == "shape":
+        assert "within its" in err  # the .npy header check, not an allocation that happened to fail
 
 
 def test_output_file_errors(setup, capsys, tmp_path, monkeypatch):

@@ -148,9 +148,7 @@ def _read_arrays(path: Path) -> dict[str, np.ndarray]:
             check_count(path, "arrays", len(members), _MAX_ARRAYS, "arrays")
             unpacked = sum(m.file_size for m in members)
             check_count(path, "arrays", unpacked, MAX_FILE_BYTES, "bytes unpacked")
-            for member in members:
-                with archive.open(member) as handle:
-                    _check_member(path, member, handle)
+            _check_members(path, archive, members)
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
     except FiMDataError:
@@ -159,6 +157,31 @@ def _read_arrays(path: Path) -> dict[str, np.ndarray]:
         raise FiMDataError(
             path, "header", "a scene file written by save_scene_npz", f"{type(error).__name__}: {error}"
         ) from error
+
+
+def check_npz_members(path: str | os.PathLike[str]) -> None:
+    """Refuse an ``.npz`` archive whose members are not ``.npy`` arrays within their listed sizes.
+
+    ``np.load`` allocates each array's declared shape before reading it; this reads only the zip directory and the
+    ``.npy`` headers, so a small damaged file cannot ask for gigabytes.
+
+    Raises:
+        FiMDataError: Naming the member, or the archive if it is not a readable zip file.
+    """
+    p = Path(path)
+    try:
+        with zipfile.ZipFile(p) as archive:
+            _check_members(p, archive, archive.infolist())
+    except FiMDataError:
+        raise
+    except Exception as error:  # a damaged archive raises many kinds (BadZipFile, zlib.error, EOFError, ...)
+        raise FiMDataError(p, "archive", "a readable .npz archive", f"{type(error).__name__}: {error}") from error
+
+
+def _check_members(path: Path, archive: zipfile.ZipFile, members: list[zipfile.ZipInfo]) -> None:
+    for member in members:
+        with archive.open(member) as handle:
+            _check_member(path, member, handle)
 
 
 def _check_member(path: Path, member: zipfile.ZipInfo, handle: IO[bytes]) -> None:

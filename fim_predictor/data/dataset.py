@@ -13,6 +13,7 @@ from torch.utils.data import Dataset
 
 from fim_env.errors import FiMDataError
 from fim_env.sample import SampleConfig, TargetSample
+from fim_env.scenes.scene_io import check_npz_members
 from fim_predictor.data.builder import FORMAT_VERSION, config_from_dict
 
 _STRING_FIELDS = ("scenario_id", "track_id", "source")
@@ -96,6 +97,7 @@ class ShardDataset(Dataset[TargetSample]):
             return self._cache[k]
         path = self._shard_path(k)
         try:
+            check_npz_members(path)  # before np.load allocates the shapes the headers declare
             with np.load(path, allow_pickle=False) as data:
                 arrays = {name: data[name] for name in TargetSample.field_names()}
         except Exception as error:  # noqa: BLE001 - zipfile, zlib and the npy header parser each raise their own
