@@ -13,9 +13,10 @@
 # DDP:     torchrun --nproc_per_node 2 -m fim_predictor.train --config configs/highway.yaml --out runs/highway
 # A small model for 2 CPU cores (hidden 64, fewer rollouts, Bi-Mamba x2); drop the model overrides for the paper's
 # full size (hidden 128, Bi-Mamba x4).
-# Quickstart budget: as written (300 / 100 scenes, 20 epochs) it generates, trains and validates in about 10 minutes
+# Quickstart budget: as written (600 / 100 scenes, 15 epochs) it generates, trains and validates in about 15 minutes
 # on 2 CPU cores; its figures are in README.md and benchmarks/RESULTS.md (summary.json's "cv/" keys: constant
-# velocity on the same val scenes).
+# velocity on the same val scenes). 600 scenes for 15 epochs beat 300 for 30 at the same number of steps
+# (benchmarks/RESULTS.md, "The forecasting fix").
 out: runs/highway
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead (fim_predictor/data/presets.py)
@@ -24,15 +25,17 @@ model:
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
   # token_stride 3: the refinement and the Bi-Mamba run over 10 tokens of 3 steps each instead of 30 (most of a CPU
-  # step's cost; benchmarks/train_speed.py); mamba_state 8 halves the scan's state. Proposals are residuals of the
-  # constant-velocity extrapolation (decoder.anchor: cv, the default). Drop these for the paper's full size.
-  decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3}
+  # step's cost; benchmarks/train_speed.py); mamba_state 8 halves the scan's state. Proposals are residuals of a
+  # learned mix of the constant-velocity extrapolation and their own GRT driven at the current speed (anchor: blend;
+  # with the default cv anchor the modes of some seeds sat on one line for 5 epochs), and each query embeds its GRT's
+  # path (grt_query). Drop these for the paper's full size.
+  decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3, anchor: blend, grt_query: true}
 data:
   source: highway
   sample: {max_agents: 16, max_lanes: 48}
   highway:
     env_ids: [highway-v0, merge-v0, roundabout-v0, intersection-v0]
-    train_scenes: 300
+    train_scenes: 600
     val_scenes: 100
     seed: 0
     episode_seconds: 8.0
@@ -44,8 +47,9 @@ optim:
   warmup_steps: 20
   min_lr_ratio: 0.05
   grad_clip: 5.0
+  ema_decay: 0.98           # validate, keep and ship the moving average of the weights (about 50 steps)
 train:
-  epochs: 20
+  epochs: 15
   batch_size: 16
   eval_every: null          # validate at the end of each epoch
   checkpoint_every: 50

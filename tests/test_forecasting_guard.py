@@ -1,11 +1,11 @@
 """Guard of the main job's outcome: a small FiM trained on generated scenes forecasts, with modes that differ.
 
-Trains the quickstart pipeline (``configs/highway.yaml``, ``fim quickstart``) for 6 of its 20 epochs, then
-checks on its held-out validation scenes that FiM beats constant velocity on brier-minFDE_6 and minFDE_6 and that
+Trains the quickstart pipeline (``configs/highway.yaml``, ``fim quickstart``) for 6 of its 15 epochs, then
+checks on its held-out validation scenes that FiM beats constant velocity on brier-minFDE_6 and minFDE_6, that
 the modes did not collapse (endpoint spread and the share of modes farther than 2 m from the winner,
-:mod:`fim_predictor.metrics.diversity`). Measured when it was written: brier-minFDE_6 5.09 vs 5.58, minFDE_6 4.41 vs
-5.58, spread_6 2.8 m, far-share_6 0.59; brier_6 was still 0.68 after 6 epochs, so it is not asserted here.
-Accuracy assertions only, no timing; about 6 minutes on 2 cores. Training is deterministic for a seed.
+:mod:`fim_predictor.metrics.diversity`) and that the probabilities are not uniform (brier_6 below (5/6)^2).
+Measured figures are in ``benchmarks/RESULTS.md`` ("CI guard"). Accuracy assertions only, no timing; about
+6 minutes on 2 cores. Training is deterministic for a seed.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ def test_small_fim_beats_constant_velocity_with_diverse_modes(tmp_path) -> None:
     fim, cv = rows["FiM"]["argoverse"], rows["constant velocity"]["argoverse"]
     assert fim["brier-minFDE_6"] < 0.95 * cv["brier-minFDE_6"], (fim, cv)
     assert fim["minFDE_6"] < 0.9 * cv["minFDE_6"], (fim, cv)
+    assert fim["brier_6"] < 0.67, fim  # uniform probabilities over 6 modes: (5/6)^2 = 0.694
     summary = json.loads((out / "summary.json").read_text())
     last = summary["metrics"]  # the trainer's last validation, on the same held-out scenes
     assert last["spread_6"] > 1.0, last  # metres between two modes' endpoints; collapsed modes: ~0

@@ -44,12 +44,12 @@ def test_quickstart_bad_override(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_quickstart_default_beats_constant_velocity(tmp_path):
-    """The README's main job as written (about 5 minutes on 2 cores)."""
+    """The README's main job as written (about 15 minutes on 2 cores): FiM within 0.8x constant velocity."""
     out = tmp_path / "qs"
     assert quickstart(["--out", str(out), "--pictures", "0", "--set", "log.progress=false"]) == 0
     rows = json.loads((out / "eval.json").read_text())["rows"]
     fim = rows["FiM"]["argoverse"]["brier-minFDE_6"]
-    assert fim < rows["constant velocity"]["argoverse"]["brier-minFDE_6"]
+    assert fim < 0.8 * rows["constant velocity"]["argoverse"]["brier-minFDE_6"]
 
 
 @pytest.mark.parametrize("fault", ["eval_json_is_dir", "disk_full"])
