@@ -12,6 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+MAX_GRID_CELLS = 1 << 18
+"""The most cells a grid may have (512 x 512; the presets use at most 48 x 32), checked before anything is sized."""
+
 
 @dataclass(frozen=True)
 class GridSpec:
@@ -33,6 +36,11 @@ class GridSpec:
     def __post_init__(self) -> None:
         if self.height < 1 or self.width < 1:
             raise ValueError(f"grid height and width must be >= 1, got {self.height} x {self.width}")
+        if self.height * self.width > MAX_GRID_CELLS:
+            raise ValueError(
+                f"a {self.height} x {self.width} grid has more than {MAX_GRID_CELLS} cells (every cell is a token "
+                "of the grid reasoner and a state of the MDP)"
+            )
         if not self.resolution > 0:
             raise ValueError(f"resolution must be > 0 metres, got {self.resolution}")
         if self.agent_cell is None:

@@ -15,6 +15,7 @@ import numpy as np
 from fim_env.errors import FiMDataError
 from fim_env.geometry import resample_polyline, to_local, wrap_angle
 from fim_env.grid import GridSpec, demo_path, occupancy_maps
+from fim_env.scenes.checks import MAX_AGENT_STEPS, MAX_MAP_POINTS, MAX_STEPS
 from fim_env.scenes.scene import Scene, SceneMap
 
 AGENT_FEATURES = ("x", "y", "cos_heading", "sin_heading", "vx", "vy")
@@ -71,6 +72,18 @@ class SampleConfig:
             raise ValueError("demo_future_steps must lie in [1, long_future_steps]")
         if self.max_agents < 1 or self.max_lanes < 1 or self.lane_points < 2:
             raise ValueError("max_agents, max_lanes must be >= 1 and lane_points >= 2")
+        # a sample's arrays are sized by these numbers: bound them before anything is allocated
+        steps = max(self.history_steps, self.long_future_steps, self.plan_horizon + 1)
+        if steps > MAX_STEPS or self.max_agents * steps > MAX_AGENT_STEPS:
+            raise ValueError(
+                f"max_agents={self.max_agents} x {steps} steps exceeds the limit of {MAX_AGENT_STEPS} agent steps "
+                f"(and {MAX_STEPS} steps) of a sample"
+            )
+        if self.max_lanes * self.lane_points > MAX_MAP_POINTS:
+            raise ValueError(
+                f"max_lanes={self.max_lanes} x lane_points={self.lane_points} exceeds the limit of {MAX_MAP_POINTS} "
+                "lane points of a sample"
+            )
 
 
 @dataclass

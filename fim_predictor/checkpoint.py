@@ -190,7 +190,6 @@ SIZE_LIMITS: dict[str, int] = {
     "encoder.num_lane_types": 1024,
     "grid.height": 1024,
     "grid.width": 1024,
-    "grid.num_cells": 1 << 18,  # e.g. 512 x 512: every cell is a token of the grid reasoner
     "grid.plan_horizon": 1000,
     "grid.layers": 32,
     "qirl.num_rollouts_train": 10_000,

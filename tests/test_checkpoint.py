@@ -191,7 +191,7 @@ def _checkpoint_with_config(path, change) -> None:
     ("change", "message"),
     [
         (lambda c: c.update(hidden_size=32768), "hidden_size=32768 exceeds"),
-        (lambda c: c["grid"].update(height=1000, width=1000), "grid.num_cells=1000000 exceeds"),
+        (lambda c: c["grid"].update(height=1000, width=1000), "a 1000 x 1000 grid has more than 262144 cells"),
         (lambda c: c["encoder"].update(context_layers=10_000), "encoder.context_layers=10000 exceeds"),
         (lambda c: c["qirl"].update(num_rollouts_eval=10**7), "qirl.num_rollouts_eval=10000000 exceeds"),
         (lambda c: c["decoder"].update(num_modes=5000), "decoder.num_modes=5000 exceeds"),
@@ -207,5 +207,5 @@ def test_config_sizes_are_bounded_before_a_model_is_built(tmp_path, monkeypatch,
         raise AssertionError("a model was built from the oversized config")
 
     monkeypatch.setattr(ckpt, "FiMModel", no_model)
-    with pytest.raises(CheckpointError, match=f"big.pt is malformed: model config {message}"):
+    with pytest.raises(CheckpointError, match=f"big.pt is malformed: (model config )?{message}"):
         load_model(path)

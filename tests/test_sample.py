@@ -101,3 +101,17 @@ def test_field_names_cover_dataclass():
 def test_grid_resolution_changes_demo():
     coarse = build_sample(straight_scene(), 0, replace(CONFIG, grid=GridSpec(16, 16, 5.0), plan_horizon=20))
     assert int(coarse.demo_length) == 6  # 30 m straight ahead at 5 m per cell
+
+
+def test_sample_and_grid_sizes_are_bounded_before_anything_is_allocated() -> None:
+    from fim_env.grid import MAX_GRID_CELLS
+
+    with pytest.raises(ValueError, match="agent steps"):
+        SampleConfig(max_agents=10**6)
+    with pytest.raises(ValueError, match="lane points"):
+        SampleConfig(max_lanes=10**6, lane_points=10)
+    with pytest.raises(ValueError, match="steps"):
+        SampleConfig(history_steps=10**6)
+    with pytest.raises(ValueError, match=f"more than {MAX_GRID_CELLS} cells"):
+        GridSpec(height=1024, width=1024)
+    assert GridSpec(height=512, width=512).shape == (512, 512)
