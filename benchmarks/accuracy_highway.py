@@ -69,13 +69,15 @@ SINGLE_MODE_MR = "MR_1"
 
 # ---------------------------------------------------------------------- variants (the paper's ablation tables)
 # Overrides on the benchmark's base model (configs/highway.yaml: hidden 64, QIRL, OGM, refinement, Bi-Mamba x2 with
-# token_stride 3, mode self-attention, constant-velocity anchor). The full model is the same in every table, so its
-# runs are shared. Corpora built before the 32 x 20 grid of 4 m (issue 13) must be rebuilt for it.
+# token_stride 3, mode self-attention, the blend anchor of constant velocity and each GRT). The reasoners without
+# GRTs (Vanilla, C.A.) take the constant-velocity anchor, the rest of their model unchanged. The full model is the
+# same in every table, so its runs are shared. Corpora built before the 32 x 20 grid of 4 m (issue 13) must be
+# rebuilt for it.
 FULL: dict[str, Any] = {}
 VARIANTS: dict[str, dict[str, Any]] = {
     "full": FULL,
-    "vanilla": {"model.reasoner": "none"},
-    "cross_attention": {"model.reasoner": "cross_attention"},
+    "vanilla": {"model.reasoner": "none", "model.decoder.anchor": "cv"},
+    "cross_attention": {"model.reasoner": "cross_attention", "model.decoder.anchor": "cv"},
     "no_ogm_no_refine": {"model.use_ogm": False, "model.decoder.refinement": False},
     "ogm_only": {"model.decoder.refinement": False},
     "refine_only": {"model.use_ogm": False},

@@ -130,7 +130,10 @@ def test_one_training_run_and_its_test_record(corpus):
     record = bench.run_one(recipe, "vanilla", 0, budget)
     run = bench.run_dir(recipe, "vanilla", 0)
     assert (run / "best.pt").exists() and (run / "test_metrics.json").exists()
-    assert record["test"]["all"]["count"] == 6 and record["overrides"] == {"model.reasoner": "none"}
+    assert record["test"]["all"]["count"] == 6 and record["overrides"] == {
+        "model.reasoner": "none",
+        "model.decoder.anchor": "cv",
+    }
     assert record["train_view"]["samples"] >= 8
     config = yaml.safe_load((run / "config.yaml").read_text())
     assert config["model"]["reasoner"] == "none" and config["train"]["seed"] == 0

@@ -1,11 +1,12 @@
 """Guard of the main job's outcome: a small FiM trained on generated scenes forecasts, with modes that differ.
 
-Trains the quickstart pipeline (``configs/highway.yaml``, ``fim quickstart``) for 6 of its 15 epochs, then
+Trains the quickstart pipeline (``configs/highway.yaml``, ``fim quickstart``) for 4 of its 15 epochs, then
 checks on its held-out validation scenes that FiM beats constant velocity on brier-minFDE_6 and minFDE_6, that
 the modes did not collapse (endpoint spread and the share of modes farther than 2 m from the winner,
 :mod:`fim_predictor.metrics.diversity`) and that the probabilities are not uniform (brier_6 below (5/6)^2).
 Measured figures are in ``benchmarks/RESULTS.md`` ("CI guard"). Accuracy assertions only, no timing; about
-6 minutes on 2 cores. Training is deterministic for a seed.
+5 minutes on 2 cores (much of it generating the 600 training scenes); its timeout allows a loaded machine.
+Training is deterministic for a seed.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import pytest
 from fim_predictor.quickstart import main as quickstart
 
 SMALL = [
-    "train.epochs=6",
+    "train.epochs=4",
     "log.progress=false",
     "log.tensorboard=false",
 ]
@@ -28,6 +29,7 @@ def _mpl(tmp_path, monkeypatch):
     monkeypatch.setenv("MPLCONFIGDIR", str(tmp_path / "mpl"))
 
 
+@pytest.mark.timeout(2400)
 def test_small_fim_beats_constant_velocity_with_diverse_modes(tmp_path) -> None:
     out = tmp_path / "guard"
     assert quickstart(["--out", str(out), "--pictures", "0", "--set", *SMALL]) == 0
