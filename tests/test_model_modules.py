@@ -219,7 +219,8 @@ def test_relative_score_head_starts_at_the_cluster_shares_and_sees_mode_differen
         fresh.net[0].weight[:, 8:16] = 0.0  # drop the uncentred copy: the logits ignore the common shift
     torch.testing.assert_close(fresh(features, sizes), fresh(features + 3.0, sizes))
     # an empty cluster gets a finite, low logit
-    empty = head(features, torch.tensor([[1.0, 0.0, 0.0, 0.0], [0.25, 0.25, 0.25, 0.25]]))
+    with torch.no_grad():
+        empty = head(features, torch.tensor([[1.0, 0.0, 0.0, 0.0], [0.25, 0.25, 0.25, 0.25]]))
     assert torch.isfinite(empty).all() and float(empty[0, 1]) < float(empty[0, 0])
     plain = ScoreHead(8)
     assert plain.prior_weight is None and plain.net[0].in_features == 9 and head.net[0].in_features == 17

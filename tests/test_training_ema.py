@@ -135,7 +135,7 @@ def test_resume_without_an_average_and_bad_decay_are_refused(tmp_path, cache) ->
     plain = load_config(tiny_yaml(tmp_path / "p.yaml", tmp_path / "plain", cache), [])
     train(plain)
     shutil.copytree(tmp_path / "plain", tmp_path / "now_ema")
-    with pytest.raises(CheckpointError, match="holds no weight average"):
+    with pytest.raises(CheckpointError, match="holds no weight average"), pytest.warns(UserWarning, match="ema_decay"):
         train(_config(tmp_path, cache, "now_ema"), resume="auto")
     for bad in ("1.0", "-0.1", "x"):
         with pytest.raises(ConfigError, match="ema_decay"):
