@@ -9,6 +9,7 @@ the bound.
 
 from __future__ import annotations
 
+import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from os import PathLike
 from pathlib import Path
@@ -105,6 +106,21 @@ def check_file_size(path: Path, field: str, kind: str, limit: int = MAX_FILE_BYT
     if not path.is_file():
         raise FiMDataError(path, field, f"a readable {kind}", "not a file")
     check_count(path, field, size, limit, "bytes")
+
+
+def xml_root(path: str | PathLike[str], root_tag: str, kind: str) -> ET.Element:
+    """The root element of an XML file read whole, which must be ``<root_tag>``.
+
+    Raises:
+        FiMDataError: With field ``xml`` if the file is not well-formed XML, ``<root>`` for another root element.
+    """
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError) as exc:
+        raise FiMDataError(path, "xml", f"a well-formed {kind}", str(exc)) from exc
+    if root.tag != root_tag:
+        raise FiMDataError(path, "<root>", f"a <{root_tag}> element", f"<{root.tag}>")
+    return root
 
 
 def is_integer(value: object) -> bool:

@@ -24,7 +24,7 @@ import numpy as np
 from fim_env.errors import FiMDataError
 from fim_env.geometry import resample_polyline
 from fim_env.scenes.agent_types import AgentType
-from fim_env.scenes.checks import check_file_size, check_scene_size
+from fim_env.scenes.checks import check_file_size, check_scene_size, xml_root
 from fim_env.scenes.scene import LaneSegment, Scene, SceneMap
 
 __all__ = ["COMMONROAD_OBSTACLE_TYPES", "load_commonroad"]
@@ -105,12 +105,7 @@ def load_commonroad(
     path = Path(xml)
     where = str(path)
     check_file_size(path, "xml", "CommonRoad XML file")
-    try:
-        root = ET.parse(path).getroot()
-    except (ET.ParseError, OSError) as exc:
-        raise FiMDataError(path, "xml", "a well-formed CommonRoad XML file", str(exc)) from exc
-    if root.tag != "commonRoad":
-        raise FiMDataError(path, "<root>", "a <commonRoad> element", f"<{root.tag}>")
+    root = xml_root(path, "commonRoad", "CommonRoad XML file")
     dt = _number(root.get("timeStepSize"), where, "commonRoad@timeStepSize")
     if not dt > 0:
         raise FiMDataError(path, "commonRoad@timeStepSize", "a positive step in seconds", str(dt))

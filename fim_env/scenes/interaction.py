@@ -37,7 +37,7 @@ from pyproj import Proj
 from fim_env.errors import FiMDataError
 from fim_env.geometry import resample_polyline
 from fim_env.scenes.agent_types import AgentType
-from fim_env.scenes.checks import MAX_STEPS, check_count, check_file_size, check_scene_size
+from fim_env.scenes.checks import MAX_STEPS, check_count, check_file_size, check_scene_size, xml_root
 from fim_env.scenes.frame_rate import nominal_frame_rate
 from fim_env.scenes.scene import LaneSegment, Scene, SceneMap
 
@@ -488,12 +488,7 @@ def load_lanelet2_map(map_osm: str | PathLike[str], *, origin: tuple[float, floa
 
 @functools.lru_cache(maxsize=8)
 def _parse_lanelet2(path: str, _mtime: int, _size: int, origin: tuple[float, float]) -> SceneMap:
-    try:
-        root = ET.parse(path).getroot()
-    except (ET.ParseError, OSError) as exc:
-        raise FiMDataError(path, "xml", "a well-formed Lanelet2 OSM XML file", str(exc)) from exc
-    if root.tag != "osm":
-        raise FiMDataError(path, "<root>", "an <osm> element", f"<{root.tag}>")
+    root = xml_root(path, "osm", "Lanelet2 OSM XML file")
     xy = _project_nodes(root, path, origin)
     ways: dict[str, tuple[list[str], dict[str, str]]] = {}
     for way in root.iter("way"):
