@@ -44,7 +44,7 @@ def test_quickstart_bad_override(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_quickstart_default_beats_constant_velocity(tmp_path):
-    """The README's main job as written (about 15 minutes on 2 cores): FiM within 0.8x constant velocity."""
+    """The README's main job as written (10 minutes and more on 2 cores): FiM within 0.8x constant velocity."""
     out = tmp_path / "qs"
     assert quickstart(["--out", str(out), "--pictures", "0", "--set", "log.progress=false"]) == 0
     rows = json.loads((out / "eval.json").read_text())["rows"]
