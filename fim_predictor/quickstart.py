@@ -3,8 +3,8 @@
 The main job of the README. It trains with ``configs/highway.yaml`` (600 / 100 generated scenes, 15 epochs: about
 7 minutes of training on 2 CPU cores, plus generating the scenes), evaluates the best checkpoint on the held-out
 validation scenes beside the constant-velocity baseline (``eval.json``, the table printed), and draws predictions
-for new scenes that neither split contains (``pictures/*.png``). Everything lands in ``--out`` (default ``runs/quickstart``); rerunning the
-same command resumes an interrupted run.
+for new scenes that neither split contains (``pictures/*.png``). Everything lands in ``--out`` (default
+``runs/quickstart``); rerunning the same command resumes an interrupted run.
 """
 
 from __future__ import annotations
