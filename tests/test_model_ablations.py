@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_model_support import needs_mamba, one_torch_thread, tiny_batch, tiny_config, tiny_decoder  # noqa: F401 (autouse fixture)
+from test_model_support import (  # noqa: F401 (one_torch_thread: autouse fixture)
+    assert_gradients_reach_every_parameter,
+    needs_mamba,
+    one_torch_thread,
+    tiny_batch,
+    tiny_config,
+    tiny_decoder,
+    train_steps_stay_finite,
+)
 
 from fim_predictor.model.fim import FiMModel
 
@@ -52,21 +60,8 @@ def test_ablation_forward_backward_and_training(name: str) -> None:
     assert losses.ogm.item() == 0.0 if not config.use_ogm else losses.ogm.item() > 0.0
     assert losses.reg_refined.item() == 0.0 if not config.decoder.refinement else losses.reg_refined.item() > 0.0
     losses.total.backward()
-    # gradients reach every parameter the config builds (no documented exceptions)
-    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
-    assert not missing, missing
-    bad = [n for n, p in model.named_parameters() if p.grad is not None and not torch.isfinite(p.grad).all()]
-    assert not bad, bad
-
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    for step in range(3):
-        opt.zero_grad()
-        out = model(batch, generator=torch.Generator().manual_seed(step))
-        losses = model.loss(batch, out)
-        for key, value in losses.as_dict().items():
-            assert torch.isfinite(torch.tensor(value)), (key, value)
-        losses.total.backward()
-        opt.step()
+    assert_gradients_reach_every_parameter(model)  # every parameter the config builds
+    train_steps_stay_finite(model, batch, steps=3)
     model.eval()
     with torch.no_grad():
         ev = model(batch)

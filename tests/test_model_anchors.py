@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_model_support import needs_mamba, one_torch_thread, tiny_batch, tiny_config, tiny_decoder  # noqa: F401 (autouse fixture)
+from test_model_support import (  # noqa: F401 (one_torch_thread: autouse fixture)
+    assert_gradients_reach_every_parameter,
+    needs_mamba,
+    one_torch_thread,
+    tiny_batch,
+    tiny_config,
+    tiny_decoder,
+    train_steps_stay_finite,
+)
 
 from fim_predictor.baselines import constant_velocity
 from fim_predictor.checkpoint import config_from_dict, config_to_dict, migrate_config_dict
@@ -50,17 +58,8 @@ def test_variant_forward_backward_and_training(name: str) -> None:
     if config.loss.proposal_weight > 0:
         assert losses.reg_all.item() > 0.0
     losses.total.backward()
-    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
-    assert not missing, missing
-    bad = [n for n, p in model.named_parameters() if p.grad is not None and not torch.isfinite(p.grad).all()]
-    assert not bad, bad
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    for step in range(2):
-        opt.zero_grad()
-        losses = model.loss(batch, model(batch, generator=torch.Generator().manual_seed(step)))
-        assert all(torch.isfinite(torch.tensor(v)) for v in losses.as_dict().values())
-        losses.total.backward()
-        opt.step()
+    assert_gradients_reach_every_parameter(model)
+    train_steps_stay_finite(model, batch, steps=2)
 
 
 def test_anchor_default_and_bad_values() -> None:

@@ -75,6 +75,26 @@ def tiny_batch(config: FiMConfig, *, scenes: int = 2, targets: int = 2, speed: f
     return collate_samples(samples)
 
 
+def assert_gradients_reach_every_parameter(model: torch.nn.Module) -> None:
+    """After a backward pass: every trainable parameter has a finite gradient (no documented exceptions)."""
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, missing
+    bad = [n for n, p in model.named_parameters() if p.grad is not None and not torch.isfinite(p.grad).all()]
+    assert not bad, bad
+
+
+def train_steps_stay_finite(model: torch.nn.Module, batch: Batch, steps: int) -> None:
+    """``steps`` Adam steps on one batch, every loss term finite at each."""
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for step in range(steps):
+        opt.zero_grad()
+        losses = model.loss(batch, model(batch, generator=torch.Generator().manual_seed(step)))
+        for key, value in losses.as_dict().items():
+            assert torch.isfinite(torch.tensor(value)), (key, value)
+        losses.total.backward()
+        opt.step()
+
+
 def test_tiny_batch_matches_tiny_config() -> None:
     config = tiny_config()
     batch = tiny_batch(config)

@@ -8,6 +8,8 @@ share of ground-truth endpoints outside each grid and of clipped demonstrations 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from fim_env.grid import GridSpec
 from fim_env.sample import SampleConfig
 
@@ -26,22 +28,6 @@ PRESETS: dict[str, SampleConfig] = {
         lane_radius=120.0,
         grid=GridSpec(height=48, width=32, resolution=3.0, agent_cell=(8, 16)),
         plan_horizon=44,
-        ogm_steps=6,
-        ogm_stride=10,
-    ),
-    # The AV2 grid before the one above: 48 x 32 cells of 2 m, 71 m ahead.
-    "av2_2m": SampleConfig(
-        history_steps=50,
-        future_steps=60,
-        long_future_steps=60,
-        demo_future_steps=60,
-        max_agents=48,
-        agent_radius=100.0,
-        max_lanes=128,
-        lane_points=10,
-        lane_radius=100.0,
-        grid=GridSpec(height=48, width=32, resolution=2.0),
-        plan_horizon=40,
         ogm_steps=6,
         ogm_stride=10,
     ),
@@ -81,23 +67,18 @@ PRESETS: dict[str, SampleConfig] = {
         ogm_steps=6,
         ogm_stride=5,
     ),
-    # The highway grid before the one above: 32 x 32 cells of 2 m (P2T's resolution), 47 m ahead.
-    "highway_2m": SampleConfig(
-        history_steps=20,
-        future_steps=30,
-        long_future_steps=30,
-        demo_future_steps=30,
-        max_agents=32,
-        agent_radius=80.0,
-        max_lanes=64,
-        lane_points=10,
-        lane_radius=80.0,
-        grid=GridSpec(height=32, width=32, resolution=2.0),
-        plan_horizon=30,
-        ogm_steps=6,
-        ogm_stride=5,
-    ),
 }
+# The grids before the ones above (issue 13), otherwise the same settings.
+# AV2: 48 x 32 cells of 2 m, 71 m ahead.
+PRESETS["av2_2m"] = replace(
+    PRESETS["av2"],
+    agent_radius=100.0,
+    lane_radius=100.0,
+    grid=GridSpec(height=48, width=32, resolution=2.0),
+    plan_horizon=40,
+)
+# highway-env: 32 x 32 cells of 2 m (P2T's resolution), 47 m ahead.
+PRESETS["highway_2m"] = replace(PRESETS["highway"], grid=GridSpec(height=32, width=32, resolution=2.0), plan_horizon=30)
 
 
 def preset(name: str) -> SampleConfig:
