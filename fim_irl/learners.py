@@ -9,17 +9,21 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 from torch import nn
 
 from ._checks import check_horizon, check_start, check_valid
-from .loss import maxent_irl_loss, prepare_demo
+from .loss import DemoPath, maxent_nll, prepare_demo
 from .moves import MOVES_8
 from .soft_vi import soft_value_iteration, visitation_frequency
 
 __all__ = ["DeepMaxEntResult", "LinearMaxEntResult", "feature_counts", "fit_deep_maxent", "fit_linear_maxent"]
+
+Objective = Callable[[torch.Tensor, torch.Tensor | None], tuple[float, torch.Tensor, torch.Tensor]]
+"""A linear learner's objective: ``(theta [F], demo rows [b] or None: all)`` to the mean NLL of those demos and
+their mean expected and empirical feature counts ``[F]`` (the NLL's gradient is their difference)."""
 
 
 def feature_counts(features: torch.Tensor, *, visitation: torch.Tensor) -> torch.Tensor:
@@ -93,23 +97,63 @@ def _check_features(features: object, layout: str) -> None:
         raise ValueError(f"features must be a float tensor {layout}, got {got}")
 
 
-def _check_common(features, demo_path, start, horizon, valid, demo_length, moves):
-    _check_features(features, "[N, F, H, W]")
-    N, F, H, W = features.shape
+class _Demos(NamedTuple):
+    """A learner's checked inputs: ``S`` scenes and the ``N`` demos on them (``S = N`` without ``scene_index``).
+
+    Attributes:
+        features: ``[S, F, H, W]`` per-cell features.
+        horizon: ``T``.
+        valid: ``[S, H, W]`` bool enterable cells, or None (all).
+        start: ``[S, 2]`` long start cells.
+        moves: The move set.
+        demo: The ``N`` demos (:class:`fim_irl.DemoPath`, counts in the features' dtype).
+        scene: ``[N]`` long scene of each demo, or None: demo ``n`` is on scene ``n``.
+    """
+
+    features: torch.Tensor
+    horizon: int
+    valid: torch.Tensor | None
+    start: torch.Tensor
+    moves: Sequence[Sequence[int]] | torch.Tensor
+    demo: DemoPath
+    scene: torch.Tensor | None
+
+
+def _check_demos(
+    features: torch.Tensor,
+    demo_path: torch.Tensor,
+    start: torch.Tensor,
+    horizon: int,
+    valid: torch.Tensor | None,
+    demo_length: torch.Tensor | None,
+    moves: Sequence[Sequence[int]] | torch.Tensor,
+    scene_index: torch.Tensor | None = None,
+) -> _Demos:
+    """Check a learner's inputs (see :func:`fit_linear_maxent`) and prepare its demos."""
+    _check_features(features, "[N, F, H, W]" if scene_index is None else "[S, F, H, W]")
+    S, _, H, W = features.shape
     T = check_horizon(horizon)
-    vmask = check_valid(valid, (N, H, W))
-    st = check_start(start, N, H, W, vmask, features.device)
+    vmask = check_valid(valid, (S, H, W))
+    st = check_start(start, S, H, W, vmask, features.device)
+    si = None
+    if scene_index is not None:
+        si = torch.as_tensor(scene_index, device=features.device)
+        if si.ndim != 1 or si.is_floating_point() or si.numel() < 1:
+            raise ValueError(f"scene_index must be a 1-D integer tensor [N], got {tuple(si.shape)}")
+        si = si.long()
+        if bool((si < 0).any()) or bool((si >= S).any()):
+            raise ValueError(f"scene_index must lie in [0, {S}), got values in [{int(si.min())}, {int(si.max())}]")
     demo = prepare_demo(
         demo_path,
-        start=st,
+        start=st if si is None else st[si],
         horizon=T,
-        shape=(N, H, W),
-        valid=vmask,
+        shape=(S if si is None else si.numel(), H, W),
+        valid=vmask if si is None or vmask is None else vmask[si],
         demo_length=demo_length,
         moves=moves,
         dtype=features.dtype,
     )
-    return N, F, H, W, T, vmask, st, demo
+    return _Demos(features, T, vmask, st, moves, demo, si)
 
 
 def fit_linear_maxent(
@@ -134,9 +178,10 @@ def fit_linear_maxent(
 ) -> LinearMaxEntResult:
     """Linear MaxEnt IRL: ``R_n = features_n . theta``, gradient = expected - empirical feature counts.
 
-    Minimises the mean NLL of the demos (plus ``l2/2 ||theta||^2``). Each update solves soft VI on the current
-    reward, computes the expected SVF from each demo's start, and steps ``theta`` along
-    ``mean_n (phi_n . SVF_n - phi_n . demo_n) + l2 theta`` with Adam or plain gradient descent.
+    Minimises the mean NLL (:func:`fim_irl.maxent_nll`) of the demos (plus ``l2/2 ||theta||^2``); ``history``
+    holds it before each update. Each update solves soft VI on the current reward, computes the expected SVF
+    from each demo's start, and steps ``theta`` along ``mean_n (phi_n . SVF_n - phi_n . demo_n) + l2 theta``
+    with Adam or plain gradient descent.
 
     Args:
         features: ``[N, F, H, W]`` float per-cell features of the ``N`` demos' scenes.
@@ -156,7 +201,7 @@ def fit_linear_maxent(
         tol: Stop when the full-batch gradient norm is below ``tol`` (checked with ``batch_size=None`` only).
         scene_index: Optional ``[N]`` long: demo ``n`` belongs to scene ``scene_index[n]``; then ``features``,
             ``start`` and ``valid`` are per *scene* (``[S, ...]``) and each update solves the ``S`` scenes once
-            (many demos per scene cost no extra solves). Not combinable with ``batch_size``.
+            (many demos per scene cost no extra solves). ``batch_size`` is then ignored (always all demos).
         callback: Called as ``callback(step, theta, loss)`` after each update.
 
     Returns:
@@ -167,56 +212,103 @@ def fit_linear_maxent(
     """
     if optimizer not in ("adam", "sgd"):
         raise ValueError(f"optimizer must be 'adam' or 'sgd', got {optimizer!r}")
-    if scene_index is not None:
-        return _fit_linear_grouped(
-            features,
-            demo_path,
-            start,
-            horizon,
-            valid,
-            demo_length,
-            moves,
-            steps,
-            lr,
-            optimizer,
-            l2,
-            init,
-            tol,
-            scene_index,
-            callback,
+    demos = _check_demos(features, demo_path, start, horizon, valid, demo_length, moves, scene_index)
+    if scene_index is None:
+        objective = _per_demo_objective(demos)
+    else:
+        objective = _per_scene_objective(demos)
+        batch_size = None  # a grouped fit always takes the full batch
+    return _descend(
+        objective,
+        num_demos=features.shape[0],
+        init=init,
+        like=features,
+        steps=steps,
+        lr=lr,
+        optimizer=optimizer,
+        l2=l2,
+        tol=tol,
+        batch_size=batch_size,
+        generator=generator,
+        callback=callback,
+    )
+
+
+def _per_demo_objective(d: _Demos) -> Objective:
+    """The objective of demos on their own scene rows (``S = N``): one solve per demo, mini-batches of rows."""
+    emp_all = feature_counts(d.features, visitation=d.demo.counts)  # [N, F]
+
+    def evaluate(theta: torch.Tensor, idx: torch.Tensor | None) -> tuple[float, torch.Tensor, torch.Tensor]:
+        f, v, s, counts, emp = (
+            x if idx is None or x is None else x[idx] for x in (d.features, d.valid, d.start, d.demo.counts, emp_all)
         )
-    N, F, H, W, T, vmask, st, demo = _check_common(features, demo_path, start, horizon, valid, demo_length, moves)
-    emp_all = feature_counts(features, visitation=demo.counts)  # [N, F]
-    theta = torch.zeros(F, dtype=features.dtype) if init is None else init.detach().clone().to(features.dtype)
+        with torch.no_grad():
+            r = torch.einsum("bfhw,f->bhw", f, theta)  # [b, H, W]
+            res = soft_value_iteration(r, horizon=d.horizon, valid=v, moves=d.moves, start=s)
+            exp_c = feature_counts(f, visitation=visitation_frequency(res))  # [b, F]
+            loss = maxent_nll(r, solved=res, counts=counts).mean()
+        return float(loss), exp_c.mean(0), emp.mean(0)
+
+    return evaluate
+
+
+def _per_scene_objective(d: _Demos) -> Objective:
+    """The objective of demos grouped by scene (``d.scene``): one solve per scene, always the full batch.
+
+    Scene ``s`` with ``n_s`` of the ``N`` demos enters with weight ``n_s / N`` and its demos' mean counts, so the
+    objective is the mean over demos, as for :func:`_per_demo_objective`; ``idx`` is always None (no batches).
+    """
+    S, _, H, W = d.features.shape
+    N = d.demo.counts.shape[0]
+    per_scene = torch.bincount(d.scene, minlength=S).to(d.features.dtype)  # [S] demos per scene
+    weight = per_scene / N  # [S]
+    emp_counts = torch.zeros((S, H, W), dtype=d.features.dtype, device=d.features.device)
+    emp_counts.index_add_(0, d.scene, d.demo.counts)  # [S, H, W] summed demo counts
+    emp = feature_counts(d.features, visitation=emp_counts).sum(0) / N  # [F]
+    mean_counts = emp_counts / per_scene.clamp(min=1)[:, None, None]  # [S, H, W]; 0 for scenes without demos
+
+    def evaluate(theta: torch.Tensor, idx: torch.Tensor | None) -> tuple[float, torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            r = torch.einsum("bfhw,f->bhw", d.features, theta)  # [S, H, W]
+            res = soft_value_iteration(r, horizon=d.horizon, valid=d.valid, moves=d.moves, start=d.start)
+            exp_c = (feature_counts(d.features, visitation=visitation_frequency(res)) * weight[:, None]).sum(0)
+            loss = (maxent_nll(r, solved=res, counts=mean_counts) * weight).sum()
+        return float(loss), exp_c, emp
+
+    return evaluate
+
+
+def _descend(
+    objective: Objective,
+    *,
+    num_demos: int,
+    init: torch.Tensor | None,
+    like: torch.Tensor,
+    steps: int,
+    lr: float,
+    optimizer: str,
+    l2: float,
+    tol: float,
+    batch_size: int | None,
+    generator: torch.Generator | None,
+    callback: Callable[[int, torch.Tensor, float], None] | None,
+) -> LinearMaxEntResult:
+    """Fit ``theta`` (dtype and device of ``like``) on an objective: :func:`fit_linear_maxent`'s loop."""
+    F = like.shape[1]
+    theta = torch.zeros(F, dtype=like.dtype) if init is None else init.detach().clone().to(like.dtype)
     if theta.shape != (F,):
         raise ValueError(f"init must have shape [{F}], got {tuple(theta.shape)}")
-    theta = nn.Parameter(theta.to(features.device))
+    theta = nn.Parameter(theta.to(like.device))
     opt = torch.optim.Adam([theta], lr=lr) if optimizer == "adam" else torch.optim.SGD([theta], lr=lr)
     result = LinearMaxEntResult(weights=theta.detach())
-
-    def evaluate(idx):
-        f = features if idx is None else features[idx]
-        v = None if vmask is None else (vmask if idx is None else vmask[idx])
-        s = st if idx is None else st[idx]
-        with torch.no_grad():
-            r = torch.einsum("bfhw,f->bhw", f, theta)
-            res = soft_value_iteration(r, horizon=T, valid=v, moves=moves, start=s)
-            svf = visitation_frequency(res)
-            exp_c = feature_counts(f, visitation=svf)
-            counts = demo.counts if idx is None else demo.counts[idx]
-            demo_r = torch.where(counts > 0, r * counts, torch.zeros_like(counts)).sum(dim=(1, 2))
-            loss = (res.log_z - demo_r).mean()
-        emp = emp_all if idx is None else emp_all[idx]
-        return loss, exp_c.mean(0), emp.mean(0)
-
     for k in range(steps):
         idx = None
-        if batch_size is not None and batch_size < N:
-            idx = torch.randperm(N, generator=generator)[:batch_size].to(features.device)
-        loss, exp_c, emp = evaluate(idx)
-        grad = exp_c - emp + l2 * theta.detach()
+        if batch_size is not None and batch_size < num_demos:
+            idx = torch.randperm(num_demos, generator=generator)[:batch_size].to(like.device)
+        loss, exp_c, emp = objective(theta, idx)
+        grad = exp_c - emp + l2 * theta.detach()  # [F] the gradient of the mean NLL + l2/2 ||theta||^2
         gn = float(grad.norm())
-        result.history.append(float(loss))
+        result.history.append(loss)
         result.grad_norm.append(gn)
         if idx is None and gn < tol:
             result.converged = True
@@ -226,92 +318,8 @@ def fit_linear_maxent(
         opt.step()
         result.steps = k + 1
         if callback is not None:
-            callback(k, theta.detach(), float(loss))
-    _, exp_c, emp = evaluate(None)
-    result.weights = theta.detach().clone()
-    result.expected_counts = exp_c
-    result.empirical_counts = emp
-    return result
-
-
-def _fit_linear_grouped(
-    features,
-    demo_path,
-    start,
-    horizon,
-    valid,
-    demo_length,
-    moves,
-    steps,
-    lr,
-    optimizer,
-    l2,
-    init,
-    tol,
-    scene_index,
-    callback,
-) -> LinearMaxEntResult:
-    """:func:`fit_linear_maxent` with demos grouped by scene (one solve per scene and update)."""
-    _check_features(features, "[S, F, H, W]")
-    S, F, H, W = features.shape
-    T = check_horizon(horizon)
-    vmask = check_valid(valid, (S, H, W))
-    st = check_start(start, S, H, W, vmask, features.device)
-    si = torch.as_tensor(scene_index, device=features.device)
-    if si.ndim != 1 or si.is_floating_point() or si.numel() < 1:
-        raise ValueError(f"scene_index must be a 1-D integer tensor [N], got {tuple(si.shape)}")
-    si = si.long()
-    if bool((si < 0).any()) or bool((si >= S).any()):
-        raise ValueError(f"scene_index must lie in [0, {S}), got values in [{int(si.min())}, {int(si.max())}]")
-    N = si.numel()
-    demo = prepare_demo(
-        demo_path,
-        start=st[si],
-        horizon=T,
-        shape=(N, H, W),
-        valid=None if vmask is None else vmask[si],
-        demo_length=demo_length,
-        moves=moves,
-        dtype=features.dtype,
-    )
-    weight = torch.bincount(si, minlength=S).to(features.dtype) / N  # [S] share of demos per scene
-    emp_counts = torch.zeros((S, H, W), dtype=features.dtype, device=features.device)
-    emp_counts.index_add_(0, si, demo.counts)
-    emp = feature_counts(features, visitation=emp_counts).sum(0) / N  # [F]
-    demo_reward_counts = emp_counts  # sum of demo counts per scene
-    theta = torch.zeros(F, dtype=features.dtype) if init is None else init.detach().clone().to(features.dtype)
-    if theta.shape != (F,):
-        raise ValueError(f"init must have shape [{F}], got {tuple(theta.shape)}")
-    theta = nn.Parameter(theta.to(features.device))
-    opt = torch.optim.Adam([theta], lr=lr) if optimizer == "adam" else torch.optim.SGD([theta], lr=lr)
-    result = LinearMaxEntResult(weights=theta.detach())
-
-    def evaluate():
-        with torch.no_grad():
-            r = torch.einsum("bfhw,f->bhw", features, theta)
-            res = soft_value_iteration(r, horizon=T, valid=vmask, moves=moves, start=st)
-            svf = visitation_frequency(res)
-            exp_c = (feature_counts(features, visitation=svf) * weight[:, None]).sum(0)
-            dr = torch.where(demo_reward_counts > 0, r * demo_reward_counts, 0.0).sum()
-            loss = ((res.log_z * weight).sum() - dr / N).item()
-        return loss, exp_c
-
-    for k in range(steps):
-        loss, exp_c = evaluate()
-        grad = exp_c - emp + l2 * theta.detach()
-        gn = float(grad.norm())
-        result.history.append(loss)
-        result.grad_norm.append(gn)
-        if gn < tol:
-            result.converged = True
-            break
-        opt.zero_grad(set_to_none=False)
-        theta.grad = grad.clone()
-        opt.step()
-        result.steps = k + 1
-        if callback is not None:
             callback(k, theta.detach(), loss)
-    _, exp_c = evaluate()
+    _, exp_c, emp = objective(theta, None)
     result.weights = theta.detach().clone()
     result.expected_counts = exp_c
     result.empirical_counts = emp
@@ -339,7 +347,8 @@ def fit_deep_maxent(
     """Deep MaxEnt IRL: any module mapping features ``[b, F, H, W]`` to a reward ``[b, H, W]``.
 
     Each epoch shuffles the demos with ``generator`` and takes one Adam step per mini-batch on the mean
-    :func:`fim_irl.maxent_irl_loss` (analytic gradient ``SVF - demo counts`` back-propagated into the module).
+    :func:`fim_irl.maxent_nll` of the demos (the value of :func:`fim_irl.maxent_irl_loss`; analytic gradient
+    ``SVF - demo counts`` back-propagated into the module).
     Runs are deterministic for a given generator seed and model initialisation (seed torch before building
     the model).
 
@@ -366,7 +375,8 @@ def fit_deep_maxent(
     Raises:
         ValueError: On bad inputs or a model output of the wrong shape.
     """
-    N, F, H, W, T, vmask, st, demo = _check_common(features, demo_path, start, horizon, valid, demo_length, moves)
+    d = _check_demos(features, demo_path, start, horizon, valid, demo_length, moves)
+    N, _, H, W = features.shape
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
     opt = optimizer or torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
@@ -381,14 +391,9 @@ def fit_deep_maxent(
                 r = r[:, 0]
             if tuple(r.shape) != (len(idx), H, W):
                 raise ValueError(f"model must map [b, F, H, W] to a reward [b, H, W], got {tuple(r.shape)}")
-            loss = maxent_irl_loss(
-                r,
-                demo_path=demo.cells[idx],
-                start=st[idx],
-                horizon=T,
-                valid=None if vmask is None else vmask[idx],
-                moves=moves,
-            )
+            v = None if d.valid is None else d.valid[idx]
+            solved = soft_value_iteration(r.detach(), horizon=d.horizon, valid=v, moves=moves, start=d.start[idx])
+            loss = maxent_nll(r, solved=solved, counts=d.demo.counts[idx].to(r.dtype)).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -1,4 +1,9 @@
-"""MaxEnt IRL loss (negative log-likelihood of demonstration paths) with an exact analytic gradient."""
+"""MaxEnt IRL loss (negative log-likelihood of demonstration paths) with an exact analytic gradient.
+
+:func:`maxent_nll` is the one place the NLL ``log Z - sum_s R(s) counts(s)`` and its gradient ``SVF - counts``
+are written: :func:`maxent_irl_loss`, the learners of :mod:`fim_irl.learners` and the FiM QIRL head (which shares
+its solve with the rollouts) all take it from a finished :func:`~fim_irl.soft_value_iteration`.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +14,9 @@ import torch
 
 from ._checks import check_horizon, check_reward, check_start, check_valid
 from .moves import MOVES_8, moves_tensor
-from .soft_vi import soft_value_iteration, visitation_frequency
+from .soft_vi import SoftVIResult, soft_value_iteration, visitation_frequency
 
-__all__ = ["DemoPath", "demo_visitation", "maxent_irl_loss", "prepare_demo"]
+__all__ = ["DemoPath", "demo_visitation", "maxent_irl_loss", "maxent_nll", "prepare_demo"]
 
 
 class DemoPath(NamedTuple):
@@ -123,21 +128,60 @@ def demo_visitation(demo_path: torch.Tensor, *, start: torch.Tensor, horizon: in
     return prepare_demo(demo_path, start=start, horizon=horizon, shape=shape, **kwargs).counts
 
 
+def _demo_reward(reward: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """``[B]`` ``sum_s R(s) counts(s)``; cells the demo never visits add 0 even where ``R = -inf`` (not NaN)."""
+    return torch.where(counts > 0, reward * counts, torch.zeros_like(counts)).sum(dim=(1, 2))  # [B]
+
+
 class _MaxEntNLL(torch.autograd.Function):
-    """Per-scene NLL ``V_0(s0) - sum_t R(demo_t)``; backward injects ``SVF - demo counts`` (exact)."""
+    """``log Z - sum_s R(s) counts(s)`` per scene; backward injects the saved ``SVF - counts`` (exact)."""
 
     @staticmethod
-    def forward(ctx, reward, valid, start, counts, horizon, moves):  # noqa: D102
-        res = soft_value_iteration(reward.detach(), horizon=horizon, valid=valid, moves=moves, start=start)
-        svf = visitation_frequency(res)
-        demo_r = torch.where(counts > 0, reward.detach() * counts, torch.zeros_like(counts)).sum(dim=(1, 2))
-        ctx.save_for_backward(svf - counts)
-        return res.log_z - demo_r
+    def forward(ctx, reward, log_z, counts, svf):  # noqa: D102
+        ctx.save_for_backward(None if svf is None else svf - counts)
+        return log_z - _demo_reward(reward.detach(), counts)
 
     @staticmethod
     def backward(ctx, grad_out):  # noqa: D102
-        (g,) = ctx.saved_tensors
-        return grad_out[:, None, None] * g, None, None, None, None, None
+        (g,) = ctx.saved_tensors  # None only when no gradient was asked for, and then backward never runs
+        return grad_out[:, None, None] * g, None, None, None
+
+
+def maxent_nll(reward: torch.Tensor, *, solved: SoftVIResult, counts: torch.Tensor) -> torch.Tensor:
+    """``[B]`` MaxEnt negative log-likelihood of demonstrations from a finished soft value iteration.
+
+    Per scene ``b``: ``nll_b = log Z_b - sum_s R_b(s) counts_b(s)`` with ``log Z_b = solved.log_z[b]``
+    (``V_0(s_0)``); for the counts of one demo path this is ``-log P(path)``. Its gradient w.r.t. ``reward`` is
+    exactly ``SVF_b - counts_b`` (the expected visitation from ``solved.start`` minus the demo's).
+
+    Args:
+        reward: ``[B, H, W]`` the reward ``solved`` was computed from (gradients flow to it).
+        solved: ``soft_value_iteration(reward.detach(), ..., start=start)``: the visitation of its policy is
+            computed (only when ``reward`` requires a gradient and gradients are enabled) and the gradient is
+            injected by one autograd Function, without a graph through the recursion. A solve with
+            ``differentiable=True`` of ``reward`` itself is differentiated by autograd instead (for checks and
+            higher-order use).
+        counts: ``[B, H, W]`` demo visitation counts in the reward's dtype (:func:`prepare_demo`'s ``counts``;
+            one demo of ``T`` moves sums to ``T + 1``, several demos of a scene may be summed or averaged).
+
+    Returns:
+        ``[B]`` NLL; ``+inf`` for a scene whose demo enters a cell of reward ``-inf``.
+
+    Raises:
+        ValueError: If ``solved`` was solved without a start (it holds no ``log Z``) or ``counts`` does not have
+            the reward's shape.
+    """
+    if solved.log_z is None:
+        raise ValueError("solved must be a soft_value_iteration result with a start (it holds log Z)")
+    if counts.shape != reward.shape:
+        raise ValueError(f"counts must have the reward's shape {tuple(reward.shape)}, got {tuple(counts.shape)}")
+    if solved.solver == "autograd":
+        return solved.log_z - _demo_reward(reward, counts)
+    svf = None
+    if torch.is_grad_enabled() and reward.requires_grad:
+        with torch.no_grad():
+            svf = visitation_frequency(solved)  # [B, H, W]
+    return _MaxEntNLL.apply(reward, solved.log_z, counts, svf)
 
 
 def maxent_irl_loss(
@@ -157,7 +201,7 @@ def maxent_irl_loss(
     Per scene ``b``: ``loss_b = log Z_b - sum_{t=0..T} R_b(demo_t) = V_0(s_0) - sum_t R(demo_t)`` over the
     ``T + 1`` cells of the (stay-padded) demo, consistent with ``V_T = R`` (the ``T`` moves visit ``T + 1``
     cells, the start included, each earning its reward). Its gradient w.r.t. ``reward`` is exactly
-    ``SVF - demo visitation counts``.
+    ``SVF - demo visitation counts`` (:func:`maxent_nll` of the solve and the demo's counts).
 
     Demo conventions (see :func:`prepare_demo`): ``demo_path [B, Ld, 2]`` long cells ``(i, j)`` starting at
     ``start``; used up to ``demo_length`` (optional ``[B]``), up to its first off-grid cell (so ``-1`` rows pad),
@@ -202,13 +246,10 @@ def maxent_irl_loss(
         moves=moves,
         dtype=reward.dtype,
     )
-    if gradient == "analytic":
-        per_scene = _MaxEntNLL.apply(reward, vmask, st, demo.counts, T, moves)
-    else:
-        res = soft_value_iteration(reward, horizon=T, valid=vmask, moves=moves, start=st, differentiable=True)
-        idx = demo.cells[..., 0] * W + demo.cells[..., 1]
-        demo_r = reward.reshape(B, -1).gather(1, idx).sum(dim=1)
-        per_scene = res.log_z - demo_r
+    analytic = gradient == "analytic"
+    solve_for = reward.detach() if analytic else reward
+    res = soft_value_iteration(solve_for, horizon=T, valid=vmask, moves=moves, start=st, differentiable=not analytic)
+    per_scene = maxent_nll(reward, solved=res, counts=demo.counts)  # [B]
     if reduction == "mean":
         return per_scene.mean()
     if reduction == "sum":

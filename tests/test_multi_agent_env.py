@@ -15,9 +15,7 @@ from fim_irl import MOVES_8, step_cells
 
 AGENT = GridSpec(12, 10, 2.0)
 SHARED = GridSpec(24, 24, 2.0, agent_cell=(12, 12))
-pytestmark = pytest.mark.filterwarnings(
-    "ignore:.*ignores unknown options", "ignore:Observation is not a NumPy array", "ignore:Observation space for"
-)
+pytestmark = pytest.mark.filterwarnings("ignore:Observation is not a NumPy array", "ignore:Observation space for")
 
 
 def small(scene=None, **kwargs):

@@ -15,7 +15,6 @@ reset holds it. Episodes are truncated after ``horizon`` moves and terminate on 
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from collections.abc import Sequence
 from os import PathLike
 from typing import Any
@@ -24,21 +23,21 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from fim_env.envs.episode import Episode, RewardSource, build_episode
-from fim_env.envs.observations import WindowBuilder, make_observation_space, normalise_reward
-from fim_env.envs.sources import SceneDataset, SceneLike, as_scene
-from fim_env.envs.tabular import TabularMDP, build_tabular
+from fim_env.envs.base import SCENE_RESET_OPTIONS, SceneGridEnv, check_reset_options
+from fim_env.envs.episode import Episode, RewardSource
+from fim_env.envs.sources import SceneDataset, SceneLike
+from fim_env.envs.tabular import TabularMDP
 from fim_env.grid import GridSpec
-from fim_env.rewards import FEATURE_NAMES, FeatureReward
+from fim_env.rewards import FEATURE_NAMES, FeatureReward, resolve_target
 from fim_env.scenes.scene import Scene
-from fim_irl.moves import MOVES_8, moves_tensor, step_cells
+from fim_irl.moves import MOVES_8, step_cells
 
 __all__ = ["FiMGridEnv"]
 
-_RESET_OPTIONS = ("scene", "scene_index", "target")
+_RESET_OPTIONS = (*SCENE_RESET_OPTIONS, "target")
 
 
-class FiMGridEnv(gym.Env):
+class FiMGridEnv(SceneGridEnv, gym.Env):
     """A scene's target agent on the grid MDP, with a reward map from a learned model or map features.
 
     Args:
@@ -98,90 +97,29 @@ class FiMGridEnv(gym.Env):
         render_mode: str | None = None,
         cell_pixels: int = 8,
     ) -> None:
-        self.grid = GridSpec() if grid is None else grid
-        if not isinstance(self.grid, GridSpec):
-            raise ValueError(f"grid must be a GridSpec, got {type(self.grid).__name__}")
-        if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
-        self.horizon = int(horizon)
-        self.moves: tuple[tuple[int, int], ...] = tuple(tuple(m) for m in moves_tensor(moves).tolist())
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        self.render_mode = render_mode
-        self.cell_pixels = int(cell_pixels)
-        self.observation_mode = observation
-        self.window_size = window_size
-        self.flatten_window = bool(flatten_window)
-        self.observation_space = make_observation_space(
-            observation, self.grid, window_size, flatten=self.flatten_window
-        )
+        grid = GridSpec() if grid is None else grid
+        self._setup_grid(grid, horizon, moves)
+        self._setup_observations(observation, window_size, flatten_window, render_mode, cell_pixels)
+        self._setup_rewards(reward, obs_features, grid, demo_future_steps)
+        self.observation_space = self._new_observation_space()
         self.action_space = spaces.Discrete(len(self.moves))
-
-        self._reward = FeatureReward(grid=self.grid) if reward is None else reward
-        self._obs_features = FeatureReward(grid=self.grid) if obs_features is None else obs_features
-        self._blocked = None if blocked is None else self._check_mask(blocked, "blocked")
-        self._block_offroad = bool(block_offroad)
-        self._goal_cells = self._check_goal_cells(goal_cells)
-        self._terminate_at_goal = bool(terminate_at_goal)
-        if demo_future_steps is not None and (isinstance(demo_future_steps, bool) or int(demo_future_steps) < 1):
-            raise ValueError(f"demo_future_steps must be None or an integer >= 1, got {demo_future_steps!r}")
-        self._demo_future_steps = None if demo_future_steps is None else int(demo_future_steps)
+        self._episodes = self._episode_cache(
+            grid=self.grid,
+            blocked=self._check_mask(blocked, "blocked"),
+            block_offroad=bool(block_offroad),
+            goal_cells=self._check_goal_cells(goal_cells),
+            terminate_at_goal=bool(terminate_at_goal),
+        )
+        self._base_scene = self._setup_scenes(scene, dataset)
         self._target = target
-        self.dataset = None if dataset is None else SceneDataset(dataset)
-        self._base_scene = as_scene(scene) if (scene is not None or self.dataset is None) else self.dataset[0]
-        self._cache: OrderedDict[tuple[int, int], Episode] = OrderedDict()
         self._overlay: dict[str, Any] = {}
         self._figure = None
         # Validate the first episode now, so bad targets and reward maps fail at construction.
         self._episode = self._make_episode(self._base_scene, target)
-        self._scene_index: int | None = 0 if (scene is None and self.dataset is not None) else None
         self._begin()
 
-    # ------------------------------------------------------------------ construction helpers
-    def _check_mask(self, mask: Any, name: str) -> np.ndarray:
-        arr = np.asarray(mask)
-        if arr.shape != self.grid.shape or arr.dtype != np.bool_:
-            raise ValueError(
-                f"{name} must be a bool array of shape {list(self.grid.shape)}, got {arr.dtype} {arr.shape}"
-            )
-        return arr.copy()
-
-    def _check_goal_cells(self, cells: Any) -> np.ndarray | None:
-        if cells is None:
-            return None
-        arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-        if not self.grid.contains(arr).all():
-            raise ValueError(
-                f"goal_cells must lie on the {self.grid.height} x {self.grid.width} grid, got {arr.tolist()}"
-            )
-        return arr
-
     def _make_episode(self, scene: Scene, target: int | str | None) -> Episode:
-        from fim_env.rewards import resolve_target
-
-        index = resolve_target(scene, target)
-        key = (id(scene), index)
-        hit = self._cache.get(key)
-        if hit is not None and hit.scene is scene:
-            self._cache.move_to_end(key)
-            return hit
-        episode = build_episode(
-            scene,
-            index,
-            grid=self.grid,
-            horizon=self.horizon,
-            reward=self._reward,
-            obs_features=self._obs_features,
-            blocked=self._blocked,
-            block_offroad=self._block_offroad,
-            goal_cells=self._goal_cells,
-            terminate_at_goal=self._terminate_at_goal,
-            demo_future_steps=self._demo_future_steps,
-        )
-        self._cache[key] = episode
-        if len(self._cache) > 16:
-            self._cache.popitem(last=False)
-        return episode
+        return self._episodes(scene, resolve_target(scene, target))
 
     def _begin(self) -> None:
         ep = self._episode
@@ -191,11 +129,8 @@ class FiMGridEnv(gym.Env):
         self._done = False
         self._overlay = {}
         if self.observation_mode != "cell":
-            static = np.stack(
-                [normalise_reward(ep.reward), ep.feature("lane"), ep.feature("offroad"), ep.feature("occupancy")]
-            )
-            self._window = WindowBuilder(static, self.window_size)
-            self._window.visit(self._cell)
+            lane, offroad, occupancy = (ep.feature(name) for name in ("lane", "offroad", "occupancy"))
+            self._window = self._window_builder(ep.reward, lane, offroad, occupancy, self._cell)
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -212,29 +147,13 @@ class FiMGridEnv(gym.Env):
             ``track_id`` and ``scene_index`` (None when the scene did not come from the dataset).
 
         Raises:
-            ValueError: Unknown options or a bad scene index.
+            ValueError: Unknown options (the message names them and the allowed ones; the key ``"options"``
+                of PettingZoo's API tests is ignored, as by the multi-agent env) or a bad scene index.
             FiMDataError: An unknown / unobserved target or an unreadable scene file.
         """
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = sorted(set(options) - set(_RESET_OPTIONS))
-        if unknown:
-            raise ValueError(f"unknown reset options {unknown}; known: {list(_RESET_OPTIONS)}")
-        if "scene" in options and "scene_index" in options:
-            raise ValueError("give either options['scene'] or options['scene_index'], not both")
-        scene = self._episode.scene
-        if "scene" in options:
-            scene, self._scene_index = as_scene(options["scene"]), None
-        elif "scene_index" in options:
-            if self.dataset is None:
-                raise ValueError("options['scene_index'] needs a dataset")
-            k = options["scene_index"]
-            if isinstance(k, bool) or not isinstance(k, int | np.integer) or not 0 <= k < len(self.dataset):
-                raise ValueError(f"options['scene_index'] must be an integer in [0, {len(self.dataset)}), got {k!r}")
-            scene, self._scene_index = self.dataset[int(k)], int(k)
-        elif self.dataset is not None:
-            k = int(self.np_random.integers(len(self.dataset)))
-            scene, self._scene_index = self.dataset[k], k
+        options = check_reset_options(options, _RESET_OPTIONS)
+        scene = self._pick_scene(options, self._episode.scene, self.np_random)
         self._episode = self._make_episode(scene, options.get("target", self._target))
         self._begin()
         info = self._info(invalid=False)
@@ -302,37 +221,11 @@ class FiMGridEnv(gym.Env):
             self._figure = None
 
     # ------------------------------------------------------------------ internals
-    def _check_action(self, action: Any) -> int:
-        if isinstance(action, np.ndarray) and action.shape == ():
-            action = action.item()
-        if isinstance(action, bool | np.bool_) or not isinstance(action, int | np.integer):
-            raise ValueError(f"action must be an integer in [0, {self.action_space.n}), got {action!r}")
-        if not 0 <= int(action) < self.action_space.n:
-            raise ValueError(f"action {int(action)} is outside the action space Discrete({self.action_space.n})")
-        return int(action)
-
     def _observation(self) -> Any:
-        cell = np.int64(self._cell[0] * self.grid.width + self._cell[1])
-        if self.observation_mode == "cell":
-            return int(cell)
-        window = self._window.window(self._cell)
-        if self.flatten_window:
-            window = window.reshape(-1)
-        if self.observation_mode == "window":
-            return window
-        step = np.asarray([min(self._t, self.horizon) / self.horizon], np.float32)
-        return {"cell": cell, "window": window, "step": step}
+        return self._observe(self._cell, lambda: self._window.window(self._cell))
 
     def _info(self, *, invalid: bool) -> dict[str, Any]:
-        demo = self._episode.demo_cells
-        demo_cell = None if demo is None else tuple(int(v) for v in demo[min(self._t, self.horizon)])
-        return {
-            "cell": self._cell,
-            "position": self.grid.cells_to_metres(np.asarray(self._cell)),
-            "step": self._t,
-            "invalid_move": invalid,
-            "demo_cell": demo_cell,
-        }
+        return self._agent_info(self._cell, self._episode.demo_cells, invalid=invalid)
 
     def _render_human(self) -> None:
         from fim_env.envs.render import display_available, show_human
@@ -415,14 +308,7 @@ class FiMGridEnv(gym.Env):
     def tabular(self) -> TabularMDP:
         """The current episode's MDP as arrays (sparse next-state form, reward, start, horizon, goals)."""
         ep = self._episode
-        return build_tabular(
-            reward=ep.reward,
-            valid=ep.valid,
-            moves=self.moves,
-            start=self.start_cell,
-            horizon=self.horizon,
-            terminal=ep.goal,
-        )
+        return self._tabular(ep.reward, ep.valid, self.start_cell, ep.goal)
 
     def optimal_return(self) -> float:
         """The best return of an episode (finite-horizon hard value iteration on :meth:`tabular`)."""
@@ -438,19 +324,8 @@ class FiMGridEnv(gym.Env):
             A ``fim_irl.SoftVIResult`` with ``start`` set; ``fim_irl.sample_rollouts(result, num_samples=L)``
             samples GRTs, ``result.policy`` is ``[1, T, A, H, W]``.
         """
-        import torch
-
-        from fim_irl import soft_value_iteration
-
         ep = self._episode
-        reward = torch.as_tensor(ep.reward, dtype=dtype or torch.float64)[None]
-        return soft_value_iteration(
-            reward,
-            horizon=self.horizon,
-            valid=torch.as_tensor(ep.valid)[None],
-            moves=self.moves,
-            start=torch.as_tensor(self.start_cell, dtype=torch.long)[None],
-        )
+        return self._solve(ep.reward[None], ep.valid[None], np.asarray([self.start_cell]), dtype)
 
     # ------------------------------------------------------------------ rendering
     def set_overlay(self, *, grts: np.ndarray | None = None, show_demo: bool = True) -> None:

@@ -28,33 +28,33 @@ the scene's current step) and the current cells of the other moving agents.
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from collections.abc import Sequence
 from os import PathLike
 from typing import Any
 
 import numpy as np
-from gymnasium import logger, spaces
+from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
-from fim_env.envs.episode import Episode, RewardSource, build_episode
+from fim_env.envs.base import SCENE_RESET_OPTIONS, SceneGridEnv, check_grid, check_reset_options
+from fim_env.envs.episode import RewardSource
 from fim_env.envs.multi_layout import Layout, build_layout, shared_path_errors
-from fim_env.envs.observations import WindowBuilder, make_observation_space, normalise_reward
+from fim_env.envs.observations import WindowBuilder
 from fim_env.envs.shared_frame import INTERPOLATIONS, resolve_shared_frame, select_agents
-from fim_env.envs.sources import SceneDataset, SceneLike, as_scene
-from fim_env.envs.tabular import TabularMDP, build_tabular
+from fim_env.envs.sources import SceneDataset, SceneLike
+from fim_env.envs.tabular import TabularMDP
 from fim_env.grid import GridSpec
 from fim_env.rewards import FeatureReward
 from fim_env.scenes.scene import Scene
-from fim_irl.moves import MOVES_8, moves_tensor, step_cells
+from fim_irl.moves import MOVES_8, step_cells
 
 __all__ = ["FiMMultiAgentEnv", "env", "parallel_env", "raw_env"]
 
-_RESET_OPTIONS = ("scene", "scene_index", "agents")
+_RESET_OPTIONS = (*SCENE_RESET_OPTIONS, "agents")
 
 
-class FiMMultiAgentEnv(ParallelEnv):
+class FiMMultiAgentEnv(SceneGridEnv, ParallelEnv):
     """Several agents of a scene on one shared grid MDP, each with its own reward map (module docstring).
 
     Args:
@@ -125,16 +125,9 @@ class FiMMultiAgentEnv(ParallelEnv):
         render_mode: str | None = None,
         cell_pixels: int = 8,
     ) -> None:
-        self.agent_grid = GridSpec() if agent_grid is None else agent_grid
+        self.agent_grid = check_grid(GridSpec() if agent_grid is None else agent_grid, "agent_grid")
         if grid is None:
             grid = self.agent_grid if isinstance(frame, str) and frame == "focal" else GridSpec(48, 48, 2.0, (24, 24))
-        for name, g in (("grid", grid), ("agent_grid", self.agent_grid)):
-            if not isinstance(g, GridSpec):
-                raise ValueError(f"{name} must be a GridSpec, got {type(g).__name__}")
-        self.grid = grid
-        if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
-        self.horizon = int(horizon)
         if isinstance(max_agents, bool) or not isinstance(max_agents, int | np.integer) or max_agents < 1:
             raise ValueError(f"max_agents must be an integer >= 1, got {max_agents!r}")
         self.max_agents = int(max_agents)
@@ -142,45 +135,28 @@ class FiMMultiAgentEnv(ParallelEnv):
             raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
         if not (np.isfinite(collision_penalty) and collision_penalty >= 0):
             raise ValueError(f"collision_penalty must be a finite number >= 0, got {collision_penalty!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        self.moves: tuple[tuple[int, int], ...] = tuple(tuple(m) for m in moves_tensor(moves).tolist())
-        self.render_mode = render_mode
-        self.cell_pixels = int(cell_pixels)
         self.collision_penalty = float(collision_penalty)
         self.swap_collisions = bool(swap_collisions)
-        self.observation_mode = observation
-        self.window_size = window_size
-        self.flatten_window = bool(flatten_window)
-        make_observation_space(observation, self.grid, window_size, flatten=self.flatten_window)  # validates
-        self._reward = FeatureReward(grid=self.agent_grid) if reward is None else reward
-        default_features = reward if isinstance(reward, FeatureReward) else FeatureReward(grid=self.agent_grid)
-        self._obs_features = default_features if obs_features is None else obs_features
+        self._setup_grid(grid, horizon, moves)
+        self._setup_observations(observation, window_size, flatten_window, render_mode, cell_pixels)
+        self._setup_rewards(reward, obs_features, self.agent_grid, demo_future_steps)
         self._settings = {
             "interpolation": interpolation,
             "outside_reward": outside_reward,
-            "blocked": self._check_mask(blocked),
+            "blocked": self._check_mask(blocked, "blocked"),
             "block_offroad": bool(block_offroad),
             "goal_cells": self._check_goal_cells(goal_cells),
             "terminate_at_goal": bool(terminate_at_goal),
         }
-        if demo_future_steps is not None and (isinstance(demo_future_steps, bool) or int(demo_future_steps) < 1):
-            raise ValueError(f"demo_future_steps must be None or an integer >= 1, got {demo_future_steps!r}")
-        self._demo_future_steps = None if demo_future_steps is None else int(demo_future_steps)
         self._agents_spec, self._pick, self._frame_spec = agents, pick, frame
-        self.dataset = None if dataset is None else SceneDataset(dataset)
-        base = as_scene(scene) if (scene is not None or self.dataset is None) else self.dataset[0]
-        self._episodes: OrderedDict[tuple[int, int], Episode] = OrderedDict()
+        self._base_scene = self._setup_scenes(scene, dataset)
+        # each agent's own episode: blocking and goals apply on the shared grid (self._settings), not here
+        self._episode_of = self._episode_cache(grid=self.agent_grid)
         self._np_random, self._np_random_seed = seeding.np_random()
-        self._scene_index: int | None = 0 if (scene is None and self.dataset is not None) else None
-        self._base_scene = base
-        layout = self._make_layout(base, agents, strict=not isinstance(agents, str))
+        layout = self._make_layout(self._base_scene, agents, strict=not isinstance(agents, str))
         n_slots = self.max_agents if self.dataset is not None else len(layout.indices)
         self.possible_agents: list[str] = [f"agent_{k}" for k in range(n_slots)]
-        self._obs_spaces = {
-            a: make_observation_space(observation, self.grid, window_size, flatten=self.flatten_window)
-            for a in self.possible_agents
-        }
+        self._obs_spaces = {a: self._new_observation_space() for a in self.possible_agents}
         self._act_spaces = {a: spaces.Discrete(len(self.moves)) for a in self.possible_agents}
         self.state_space = spaces.Box(-1, max(self.grid.shape), shape=(n_slots, 3), dtype=np.int64)
         self._begin(layout)
@@ -200,48 +176,6 @@ class FiMMultiAgentEnv(ParallelEnv):
         return agent
 
     # ------------------------------------------------------------------ construction helpers
-    def _check_mask(self, mask: Any) -> np.ndarray | None:
-        if mask is None:
-            return None
-        arr = np.asarray(mask)
-        if arr.shape != self.grid.shape or arr.dtype != np.bool_:
-            raise ValueError(
-                f"blocked must be a bool array of shape {list(self.grid.shape)}, got {arr.dtype} {arr.shape}"
-            )
-        return arr.copy()
-
-    def _check_goal_cells(self, cells: Any) -> np.ndarray | None:
-        if cells is None:
-            return None
-        arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-        if not self.grid.contains(arr).all():
-            raise ValueError(f"goal_cells must lie on the {self.grid.height} x {self.grid.width} grid")
-        return arr
-
-    def _episode_of(self, scene: Scene, index: int) -> Episode:
-        key = (id(scene), index)
-        hit = self._episodes.get(key)
-        if hit is not None and hit.scene is scene:
-            self._episodes.move_to_end(key)
-            return hit
-        ep = build_episode(
-            scene,
-            index,
-            grid=self.agent_grid,
-            horizon=self.horizon,
-            reward=self._reward,
-            obs_features=self._obs_features,
-            blocked=None,
-            block_offroad=False,
-            goal_cells=None,
-            terminate_at_goal=False,
-            demo_future_steps=self._demo_future_steps,
-        )
-        self._episodes[key] = ep
-        if len(self._episodes) > 64:
-            self._episodes.popitem(last=False)
-        return ep
-
     def _make_layout(self, scene: Scene, agents: Any, *, strict: bool) -> Layout:
         indices = select_agents(scene, agents, max_agents=self.max_agents, pick=self._pick, rng=self._np_random)
         frame = resolve_shared_frame(self._frame_spec, scene, indices)
@@ -276,9 +210,7 @@ class FiMMultiAgentEnv(ParallelEnv):
             lane, off = layout.feature("lane"), layout.feature("offroad")
             occ = layout.occupancy.astype(np.float32)
             for k in range(n):
-                w = WindowBuilder(np.stack([normalise_reward(layout.reward[k]), lane, off, occ]), self.window_size)
-                w.visit(self._paths[k][0])
-                self._windows.append(w)
+                self._windows.append(self._window_builder(layout.reward[k], lane, off, occ, self._paths[k][0]))
 
     # ------------------------------------------------------------------ PettingZoo API
     def reset(
@@ -289,35 +221,22 @@ class FiMMultiAgentEnv(ParallelEnv):
         Args:
             seed: Seeds the env's generator (dataset draws, ``pick="random"``) and the action spaces.
             options: ``{"scene": Scene | path}`` or ``{"scene_index": k}`` picks the scene, ``{"agents": ...}``
-                the agents (as the constructor's ``agents``). Other keys are ignored with a warning.
+                the agents (as the constructor's ``agents``).
 
         Returns:
             ``(observations, infos)`` keyed by agent; infos as in :meth:`step` plus ``start_reward``,
             ``scene_id`` and ``scene_index``.
+
+        Raises:
+            ValueError: Unknown options (the message names them and the allowed ones; the key ``"options"``
+                of PettingZoo's API tests is ignored) or a bad scene index.
         """
         if seed is not None:
             self._np_random, self._np_random_seed = seeding.np_random(seed)
             for k, a in enumerate(self.possible_agents):
                 self._act_spaces[a].seed(int(seed) + k)
-        options = dict(options or {})
-        unknown = sorted(set(options) - set(_RESET_OPTIONS))
-        if unknown:
-            logger.warn(f"FiMMultiAgentEnv.reset ignores unknown options {unknown}; known: {list(_RESET_OPTIONS)}")
-        if "scene" in options and "scene_index" in options:
-            raise ValueError("give either options['scene'] or options['scene_index'], not both")
-        scene = self._layout.scene
-        if "scene" in options:
-            scene, self._scene_index = as_scene(options["scene"]), None
-        elif "scene_index" in options:
-            k = options["scene_index"]
-            if self.dataset is None:
-                raise ValueError("options['scene_index'] needs a dataset")
-            if isinstance(k, bool) or not isinstance(k, int | np.integer) or not 0 <= k < len(self.dataset):
-                raise ValueError(f"options['scene_index'] must be an integer in [0, {len(self.dataset)}), got {k!r}")
-            scene, self._scene_index = self.dataset[int(k)], int(k)
-        elif self.dataset is not None:
-            k = int(self._np_random.integers(len(self.dataset)))
-            scene, self._scene_index = self.dataset[k], k
+        options = check_reset_options(options, _RESET_OPTIONS)
+        scene = self._pick_scene(options, self._layout.scene, self._np_random)
         spec = options.get("agents", self._agents_spec)
         self._begin(self._make_layout(scene, spec, strict=not isinstance(spec, str)))
         infos = {a: self._info(k, invalid=False, hit=()) for k, a in enumerate(self.agents)}
@@ -405,14 +324,6 @@ class FiMMultiAgentEnv(ParallelEnv):
         return out
 
     # ------------------------------------------------------------------ internals
-    def _check_action(self, action: Any, agent: str) -> int:
-        if isinstance(action, np.ndarray) and action.shape == ():
-            action = action.item()
-        n = len(self.moves)
-        if isinstance(action, bool | np.bool_) or not isinstance(action, int | np.integer) or not 0 <= action < n:
-            raise ValueError(f"action of {agent} must be an integer in [0, {n}) (Discrete({n})), got {action!r}")
-        return int(action)
-
     def _collisions(self, cur: np.ndarray, nxt: np.ndarray) -> np.ndarray:
         """``[m, m]`` bool: agent ``p`` collided with agent ``q`` this step (see the module docstring)."""
         m = len(cur)
@@ -425,17 +336,7 @@ class FiMMultiAgentEnv(ParallelEnv):
         return same
 
     def _observation(self, k: int) -> Any:
-        cell = self._cells[k]
-        flat = np.int64(cell[0] * self.grid.width + cell[1])
-        if self.observation_mode == "cell":
-            return int(flat)
-        window = self._window(k)
-        if self.flatten_window:
-            window = window.reshape(-1)
-        if self.observation_mode == "window":
-            return window
-        step = np.asarray([min(self._t, self.horizon) / self.horizon], np.float32)
-        return {"cell": flat, "window": window, "step": step}
+        return self._observe(self._cells[k], lambda: self._window(k))
 
     def _window(self, k: int) -> np.ndarray:
         window = self._windows[k].window(tuple(self._cells[k]))
@@ -450,17 +351,13 @@ class FiMMultiAgentEnv(ParallelEnv):
 
     def _info(self, k: int, *, invalid: bool, hit: Sequence[str]) -> dict[str, Any]:
         cell = (int(self._cells[k, 0]), int(self._cells[k, 1]))
-        demo = self._layout.demo[k]
-        return {
-            "cell": cell,
-            "position": self.grid.cells_to_metres(np.asarray(cell)),
-            "step": self._t,
-            "invalid_move": invalid,
-            "collision": bool(len(hit)),
-            "collided_with": list(hit),
-            "track_id": str(self._layout.scene.track_ids[self._layout.indices[k]]),
-            "demo_cell": None if demo is None else tuple(int(v) for v in demo[min(self._t, self.horizon)]),
-        }
+        info = self._agent_info(cell, self._layout.demo[k], invalid=invalid)
+        info.update(
+            collision=bool(len(hit)),
+            collided_with=list(hit),
+            track_id=str(self._layout.scene.track_ids[self._layout.indices[k]]),
+        )
+        return info
 
     # ------------------------------------------------------------------ access
     @property
@@ -496,29 +393,12 @@ class FiMMultiAgentEnv(ParallelEnv):
     def tabular(self, agent: str) -> TabularMDP:
         """``agent``'s own MDP on the shared grid (its reward, blocking and goals; other agents ignored)."""
         k, lay = self.slot(agent), self._layout
-        return build_tabular(
-            reward=lay.reward[k],
-            valid=lay.valid[k],
-            moves=self.moves,
-            start=tuple(lay.start[k]),
-            horizon=self.horizon,
-            terminal=lay.goal[k],
-        )
+        return self._tabular(lay.reward[k], lay.valid[k], lay.start[k], lay.goal[k])
 
     def soft_policy(self, *, dtype: Any = None) -> Any:
         """``fim_irl.soft_value_iteration`` of every agent of the episode at once (batch in agent order)."""
-        import torch
-
-        from fim_irl import soft_value_iteration
-
         lay = self._layout
-        return soft_value_iteration(
-            torch.as_tensor(lay.reward, dtype=dtype or torch.float64),
-            horizon=self.horizon,
-            valid=torch.as_tensor(lay.valid),
-            moves=self.moves,
-            start=torch.as_tensor(lay.start, dtype=torch.long),
-        )
+        return self._solve(lay.reward, lay.valid, lay.start, dtype)
 
     def render_frame(self, *, show_demo: bool = True) -> np.ndarray:
         """The current frame, whatever the render mode (see :mod:`fim_env.envs.multi_render`)."""

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 from torch.profiler import record_function
 
-from fim_irl import MOVES_8, SoftVIResult, prepare_demo, sample_rollouts, soft_value_iteration, state_visitation
+from fim_irl import MOVES_8, SoftVIResult, maxent_nll, prepare_demo, sample_rollouts, soft_value_iteration
 from fim_predictor.model.config import GridConfig, QIRLConfig
 
 
@@ -54,27 +54,6 @@ class Reasoning:
         return self.grid_tokens.gather(1, flat[..., None].expand(-1, -1, c)).view(b, n, s, c)  # [B, L, S, C]
 
 
-class _SolvedMaxEntNLL(torch.autograd.Function):
-    """``log Z - sum_t R(demo_t)`` per scene from a finished solve; backward injects ``SVF - demo counts``.
-
-    The same value and gradient as :func:`fim_irl.maxent_irl_loss` (``gradient="analytic"``), which solves the
-    (detached) reward itself; here the solve is shared with the rollouts.
-    """
-
-    @staticmethod
-    def forward(ctx, reward, log_z, counts, svf):  # noqa: D102
-        demo_r = torch.where(counts > 0, reward.detach() * counts, torch.zeros_like(counts)).sum(dim=(1, 2))
-        ctx.save_for_backward(None if svf is None else svf - counts)
-        return log_z - demo_r
-
-    @staticmethod
-    def backward(ctx, grad_out):  # noqa: D102
-        (g,) = ctx.saved_tensors
-        if g is None:
-            raise RuntimeError("solved_irl_nll was called without gradients enabled; it cannot be differentiated")
-        return grad_out[:, None, None] * g, None, None, None
-
-
 def solved_irl_nll(
     reward: torch.Tensor,
     solved: SoftVIResult,
@@ -83,6 +62,9 @@ def solved_irl_nll(
     demo_length: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``[B]`` MaxEnt IRL NLL of the demos, equal to ``maxent_irl_loss(..., reduction="none")`` in value and gradient.
+
+    :func:`fim_irl.maxent_nll` of ``solved`` (the solve the rollouts use, so the reward is solved once) and the
+    demos' counts.
 
     Args:
         reward: ``[B, H, W]`` the reward ``solved`` was computed from (gradients flow to it).
@@ -107,11 +89,7 @@ def solved_irl_nll(
         moves=MOVES_8,
         dtype=reward.dtype,
     )
-    svf = None
-    if torch.is_grad_enabled() and reward.requires_grad:
-        with torch.no_grad():
-            svf = state_visitation(solved).svf  # [B, H, W]
-    return _SolvedMaxEntNLL.apply(reward, solved.log_z, demo.counts, svf)
+    return maxent_nll(reward, solved=solved, counts=demo.counts)  # [B]
 
 
 class RewardHead(nn.Module):
