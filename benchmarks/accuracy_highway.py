@@ -33,11 +33,10 @@ import dataclasses
 import json
 import math
 import os
-import platform
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -46,12 +45,18 @@ import numpy as np
 import torch
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script from anywhere
-    sys.path.insert(0, str(ROOT))
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
 
+from benchmarks._common import (  # noqa: E402
+    ROOT,
+    Predictor,
+    baseline_predictors,
+    command_line,
+    machine_line,
+    model_predictor,
+)
 from fim_env.sample import SampleConfig  # noqa: E402
-from fim_predictor.baselines import constant_velocity, lane_constant_velocity  # noqa: E402
 from fim_predictor.data.builder import build_dataset  # noqa: E402
 from fim_predictor.data.dataset import Batch, ShardDataset  # noqa: E402
 from fim_predictor.data.labels import maneuver_labels  # noqa: E402
@@ -313,9 +318,6 @@ def spread(available: int, wanted: int) -> list[int]:
     return np.unique(np.linspace(0, available - 1, wanted).round().astype(np.int64)).tolist()
 
 
-Predictor = Callable[[Batch], tuple[torch.Tensor, torch.Tensor]]
-
-
 def evaluate_grouped(
     predictors: dict[str, Predictor], dataset: Any, *, batch_size: int = 32, limit: int | None = None
 ) -> dict[str, dict[str, dict[str, float]]]:
@@ -345,26 +347,7 @@ def evaluate_grouped(
     return {name: {g: r.compute() for g, r in groups.items()} for name, groups in rows.items()}
 
 
-BASELINES: dict[str, Predictor] = {
-    "constant velocity": lambda b: constant_velocity(b),
-    "constant velocity, 6 headings": lambda b: constant_velocity(b, num_modes=6),
-    "lane constant velocity": lambda b: lane_constant_velocity(b),
-    "lane constant velocity, 6 modes": lambda b: lane_constant_velocity(b, num_modes=6),
-}
-
-
-def model_predictor(checkpoint: Path) -> Predictor:
-    """The best checkpoint of a run as a predictor (eval mode, one rollout generator seeded once)."""
-    from fim_predictor.inference import load_predictor, rollout_generator, run_model
-
-    model, _ = load_predictor(checkpoint, "cpu")
-    generator = rollout_generator(model)
-
-    def predict(batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        out = run_model(model, batch, generator=generator)
-        return out.trajectories, out.probabilities
-
-    return predict
+BASELINES: dict[str, Predictor] = baseline_predictors(6)
 
 
 # ---------------------------------------------------------------------- stage 3: training
@@ -419,6 +402,7 @@ def run_one(recipe: Recipe, variant: str, seed: int, budget: Budget) -> dict[str
     Returns:
         The run's record (also ``<run>/test_metrics.json``).
     """
+    from fim_predictor.inference import load_predictor
     from fim_predictor.training.trainer import train
 
     out = run_dir(recipe, variant, seed)
@@ -436,7 +420,8 @@ def run_one(recipe: Recipe, variant: str, seed: int, budget: Budget) -> dict[str
     train_seconds = time.perf_counter() - start
     test = ShardDataset(split_dir(recipe, "test"))
     start = time.perf_counter()
-    metrics = evaluate_grouped({"model": model_predictor(out / "best.pt")}, test, limit=budget.max_test_samples)
+    model, _ = load_predictor(out / "best.pt", "cpu")
+    metrics = evaluate_grouped({"model": model_predictor(model)}, test, limit=budget.max_test_samples)
     record = {
         "variant": variant,
         "seed": seed,
@@ -599,15 +584,6 @@ def target_checks(runs: dict[str, list[dict[str, Any]]], baselines: dict[str, An
     }
 
 
-def machine() -> str:
-    """One line about where the figures were measured."""
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
-    return (
-        f"{platform.machine()} {os.cpu_count()}-core CPU ({platform.processor() or 'unknown'}), "
-        f"torch {torch.__version__}, load average {load:.1f}"
-    )
-
-
 # ---------------------------------------------------------------------- CLI
 def make_parser() -> argparse.ArgumentParser:
     """The argument parser."""
@@ -714,7 +690,7 @@ def main(argv: list[str] | None = None) -> int:
                 timings[f"build/{horizon}/{split}"] = {
                     **summary,
                     "date": datetime.now(UTC).isoformat(),
-                    "machine": machine(),
+                    "machine": machine_line(),
                 }
                 print(f"built {split} (GRT-{horizon}): {summary['samples']} samples in {summary['wall_seconds']:.0f} s")
                 _write_json(log_path, timings)
@@ -731,7 +707,7 @@ def main(argv: list[str] | None = None) -> int:
             "samples_full": len(test),
             "seconds": time.perf_counter() - start,
             "date": datetime.now(UTC).isoformat(),
-            "machine": machine(),
+            "machine": machine_line(),
             "metrics": metrics,
             "metrics_full": full,
         }
@@ -759,7 +735,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = {
             "recipe": str(recipe.path),
             "date": datetime.now(UTC).isoformat(),
-            "machine": machine(),
+            "machine": machine_line(),
             "budget": dataclasses.asdict(budget),
             "seeds": args.seeds,
             "tables": {t: TABLES[t] for t in tables},
@@ -767,7 +743,7 @@ def main(argv: list[str] | None = None) -> int:
             "summary": {v: summarise(rs) for v, rs in runs.items() if rs},
             "summary_maneuver": {v: summarise(rs, "maneuver") for v, rs in runs.items() if rs},
             "targets": checks,
-            "command": " ".join([Path(sys.executable).name, *sys.argv]),
+            "command": command_line(__file__, argv),
         }
         _write_json(recipe.out / "results.json", summary)
         (recipe.out / "results.md").write_text(text + "\n")

@@ -34,32 +34,37 @@ config is unchanged are reused (``--fresh`` retrains). Not part of CI.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import math
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
 
-from fim_predictor.baselines import constant_velocity, lane_constant_velocity  # noqa: E402
+from benchmarks._common import (  # noqa: E402
+    ROOT,
+    Predictor,
+    command_line,
+    load_average,
+    model_predictor,
+    shared_data_root,
+)
+from benchmarks._common import baseline_predictors as shared_baselines  # noqa: E402
+from benchmarks._common import machine_info as shared_machine_info  # noqa: E402
 from fim_predictor.checkpoint import load_model  # noqa: E402
 from fim_predictor.data.builder import build_dataset  # noqa: E402
 from fim_predictor.data.dataset import Batch, ShardDataset  # noqa: E402
 from fim_predictor.data.sources import SourceOptions  # noqa: E402
-from fim_predictor.inference import iterate_batches, rollout_generator  # noqa: E402
+from fim_predictor.inference import iterate_batches  # noqa: E402
 from fim_predictor.metrics import (  # noqa: E402
     ArgoverseAccumulator,
     CalibrationAccumulator,
@@ -90,22 +95,13 @@ QUICK_EVAL = ("scene-0796",)
 NUSCENES_KS = (1, 5, 10)
 ARGOVERSE_KS = (5, 10)
 MOVING_SPEED = 1.0  # m/s at the current step: the "moving" subset
-CONFIG = REPO / "configs" / "bench_nuscenes.yaml"
-PRETRAINED = REPO / "fim_predictor" / "assets" / "fim_highway.pt"
+CONFIG = ROOT / "configs" / "bench_nuscenes.yaml"
+PRETRAINED = ROOT / "fim_predictor" / "assets" / "fim_highway.pt"
 VARIANTS = ("scratch", "finetune")
 ROW_NAMES = {"scratch": "FiM, from scratch", "finetune": "FiM, fine-tuned from highway-env"}
 
-Predictor = Callable[[Batch], tuple[torch.Tensor, torch.Tensor]]
-"""A batch -> ``(trajectories [B, K, Tf, 2], probabilities [B, K])`` in the batch's target frames."""
-
 
 # ------------------------------------------------------------------------------------------------------ scenes
-def shared_data_root() -> Path:
-    """``$FIM_SHARED_DATA`` if set, else ``<repo>/../shared/data``."""
-    env = os.environ.get("FIM_SHARED_DATA")
-    return Path(env) if env else REPO.parent / "shared" / "data"
-
-
 def find_scenes(root: str | os.PathLike[str]) -> dict[str, Path]:
     """``{scene id: file}`` of every ScenarioNet nuScenes pickle under ``root`` (the id read from the file).
 
@@ -177,18 +173,25 @@ def scene_counts(dataset: ShardDataset) -> dict[str, int]:
 # ----------------------------------------------------------------------------------------------------- scoring
 @dataclass
 class RowScores:
-    """The accumulators of one table row (nuScenes minADE/minFDE/MR, brier-minFDE, ECE)."""
+    """The accumulators of one table row (nuScenes minADE/minFDE/MR, brier-minFDE, ECE).
 
-    nuscenes: NuScenesAccumulator = field(default_factory=lambda: NuScenesAccumulator(ks=NUSCENES_KS))
-    argoverse: dict[int, ArgoverseAccumulator] = field(
-        default_factory=lambda: {k: ArgoverseAccumulator(k=k) for k in ARGOVERSE_KS}
-    )
-    calibration: dict[int, CalibrationAccumulator] = field(
-        default_factory=lambda: {k: CalibrationAccumulator(k=k) for k in ARGOVERSE_KS}
-    )
-    within: CalibrationAccumulator = field(
-        default_factory=lambda: CalibrationAccumulator(k=max(ARGOVERSE_KS), event="within_threshold")
-    )
+    Attributes:
+        nuscenes_ks: The k of minADE_k / minFDE_k / MR_k.
+        argoverse_ks: The k of brier-minFDE_k and ECE_k (the largest also of ``ECE_k@2m``).
+    """
+
+    nuscenes_ks: tuple[int, ...] = NUSCENES_KS
+    argoverse_ks: tuple[int, ...] = ARGOVERSE_KS
+    nuscenes: NuScenesAccumulator = field(init=False)
+    argoverse: dict[int, ArgoverseAccumulator] = field(init=False)
+    calibration: dict[int, CalibrationAccumulator] = field(init=False)
+    within: CalibrationAccumulator = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.nuscenes = NuScenesAccumulator(ks=self.nuscenes_ks)
+        self.argoverse = {k: ArgoverseAccumulator(k=k) for k in self.argoverse_ks}
+        self.calibration = {k: CalibrationAccumulator(k=k) for k in self.argoverse_ks}
+        self.within = CalibrationAccumulator(k=max(self.argoverse_ks), event="within_threshold")
 
     def update(self, traj: torch.Tensor, prob: torch.Tensor, future: torch.Tensor, mask: torch.Tensor) -> None:
         """Add a batch (float64 on the CPU)."""
@@ -197,7 +200,7 @@ class RowScores:
         traj, prob = traj.detach().double().cpu(), prob.detach().double().cpu()
         future, mask = future.double().cpu(), mask.cpu()
         self.nuscenes.update(traj, prob, future, mask)
-        for k in ARGOVERSE_KS:
+        for k in self.argoverse_ks:
             self.argoverse[k].update(traj, prob, future, mask)
             self.calibration[k].update(traj, prob, future, mask)
         self.within.update(traj, prob, future, mask)
@@ -206,14 +209,14 @@ class RowScores:
         """``{"minADE_5": ..., "MR_10": ..., "brier-minFDE_10": ..., "ECE_10": ..., "ECE_10@2m": ..., "count": n}``."""
         nus = self.nuscenes.compute()
         out: dict[str, float] = {}
-        for k in NUSCENES_KS:
+        for k in self.nuscenes_ks:
             ade, fde, mr = nus.at(k)
             out |= {f"minADE_{k}": ade, f"minFDE_{k}": fde, f"MR_{k}": mr}
-        for k in ARGOVERSE_KS:
+        for k in self.argoverse_ks:
             arg = self.argoverse[k].compute().as_dict()
             out[f"brier-minFDE_{k}"] = float(arg[f"brier-minFDE_{k}"])
             out[f"ECE_{k}"] = float(self.calibration[k].compute().ece)
-        out[f"ECE_{max(ARGOVERSE_KS)}@2m"] = float(self.within.compute().ece)
+        out[f"ECE_{max(self.argoverse_ks)}@2m"] = float(self.within.compute().ece)
         out["count"] = float(nus.count)
         return out
 
@@ -223,28 +226,9 @@ def moving_mask(batch: Batch, min_speed: float = MOVING_SPEED) -> torch.Tensor:
     return batch.agent_features[:, 0, -1, 4:6].double().norm(dim=-1) >= min_speed
 
 
-def model_predictor(model: torch.nn.Module, seed: int | None = None) -> Predictor:
-    """A predictor running ``model`` in eval mode with one rollout generator seeded once (reproducible)."""
-    generator = rollout_generator(model, seed)  # type: ignore[arg-type]
-    device = next(model.parameters()).device
-    model.eval()
-
-    @torch.no_grad()
-    def predict(batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        out = model(batch.to(device), generator=generator)
-        return out.trajectories, out.probabilities
-
-    return predict
-
-
 def baseline_predictors(num_modes: int = 10) -> dict[str, Predictor]:
-    """The deterministic baselines of the table, by row name."""
-    return {
-        "constant velocity": lambda b: constant_velocity(b, num_modes=1),
-        f"constant velocity, {num_modes} headings": lambda b: constant_velocity(b, num_modes=num_modes),
-        "lane constant velocity": lambda b: lane_constant_velocity(b, num_modes=1),
-        f"lane constant velocity, {num_modes} modes": lambda b: lane_constant_velocity(b, num_modes=num_modes),
-    }
+    """The deterministic baselines of the table, by row name (:func:`benchmarks._common.baseline_predictors`)."""
+    return shared_baselines(num_modes)
 
 
 def score(
@@ -253,15 +237,20 @@ def score(
     *,
     batch_size: int = 32,
     limit: int | None = None,
+    nuscenes_ks: tuple[int, ...] = NUSCENES_KS,
+    argoverse_ks: tuple[int, ...] = ARGOVERSE_KS,
 ) -> dict[str, dict[str, dict[str, float]]]:
     """Every predictor on the same batches of ``dataset`` (in order); all samples and the moving subset.
+
+    ``nuscenes_ks`` and ``argoverse_ks`` are the k of the metrics (see :class:`RowScores`).
 
     Returns:
         ``{row: {"all": metrics, "moving": metrics}}`` (see :meth:`RowScores.result`).
     """
     n = len(dataset) if limit is None else min(limit, len(dataset))  # type: ignore[arg-type]
     subset = dataset if n == len(dataset) else torch.utils.data.Subset(dataset, range(n))  # type: ignore[arg-type]
-    rows = {name: (RowScores(), RowScores()) for name in predictors}
+    ks = {"nuscenes_ks": tuple(nuscenes_ks), "argoverse_ks": tuple(argoverse_ks)}
+    rows = {name: (RowScores(**ks), RowScores(**ks)) for name in predictors}
     for batch in iterate_batches(subset, batch_size):
         moving = moving_mask(batch)
         future, mask = batch.future, batch.future_mask
@@ -275,25 +264,22 @@ def score(
 
 # ----------------------------------------------------------------------------------------------------- machine
 def machine_info() -> dict[str, Any]:
-    """CPU, cores, torch, threads, load average, UTC date, git commit (and whether the tree had changes)."""
-    from model_speed import cpu_name  # benchmarks/ is on sys.path when run as a script or from the tests
+    """CPU, cores, torch, threads, load average, UTC date, git commit (and whether the tree had changes).
 
-    def git(*args: str) -> str:
-        try:
-            return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, timeout=10).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return ""
-
+    :func:`benchmarks._common.machine_info` under the key names of this benchmark's results (``date_utc`` without
+    the " UTC", ``cores``, ``torch_threads``), which ``accuracy_real.py`` reads too.
+    """
+    m = shared_machine_info(git=True)
     return {
-        "date_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M"),
-        "cpu": cpu_name(),
-        "cores": os.cpu_count(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-        "git_commit": git("rev-parse", "--short", "HEAD"),
-        "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+        "date_utc": m["date"].removesuffix(" UTC"),
+        "cpu": m["cpu"],
+        "cores": m["cpu_count"],
+        "python": m["python"],
+        "torch": m["torch"],
+        "torch_threads": m["threads"],
+        "load_average": m["load_average"],
+        "git_commit": m["git_commit"],
+        "git_dirty": m["git_dirty"],
     }
 
 
@@ -358,13 +344,13 @@ TABLE_COLUMNS = (
 )
 
 
-def markdown_table(rows: dict[str, dict[str, Any]], part: str) -> str:
-    """A markdown table: FiM rows as ``mean +- std``, baselines as single values."""
-    head = "| row | " + " | ".join(TABLE_COLUMNS) + " | samples |"
-    lines = [head, "|---|" + "---:|" * (len(TABLE_COLUMNS) + 1)]
+def markdown_table(rows: dict[str, dict[str, Any]], part: str, columns: Sequence[str] = TABLE_COLUMNS) -> str:
+    """A markdown table of ``columns``: FiM rows as ``mean +- std``, baselines as single values."""
+    head = "| row | " + " | ".join(columns) + " | samples |"
+    lines = [head, "|---|" + "---:|" * (len(columns) + 1)]
     for name, row in rows.items():
         cells = []
-        for col in TABLE_COLUMNS:
+        for col in columns:
             value = row[part][col]
             if isinstance(value, dict):
                 cells.append(f"{value['mean']:.3f} ± {value['std']:.3f}")
@@ -381,7 +367,7 @@ def make_parser() -> argparse.ArgumentParser:
     """The argument parser."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, help="nuScenes ScenarioNet folder (default: shared data)")
-    p.add_argument("--out", type=Path, default=REPO / "runs" / "bench_nuscenes", help="output folder")
+    p.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_nuscenes", help="output folder")
     p.add_argument("--config", type=Path, default=CONFIG, help="training config (default configs/bench_nuscenes.yaml)")
     p.add_argument("--init-from", type=Path, default=PRETRAINED, help="checkpoint to fine-tune from")
     p.add_argument("--train-scenes", nargs="+", help=f"training scene ids (default {' '.join(DEFAULT_TRAIN)})")
@@ -477,7 +463,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cfg = run_config(args, "scratch", args.seeds[0], train_dir, eval_dir, Path("-"))
     results: dict[str, Any] = {
         "benchmark": "benchmarks/accuracy_nuscenes.py",
-        "command": " ".join(["benchmarks/accuracy_nuscenes.py", *(argv if argv is not None else sys.argv[1:])]),
+        "command": command_line(__file__, argv),
         "machine": machine,
         "split": {"by": "scene", "train": train_counts, "eval": eval_counts, "data": str(data)},
         "seeds": list(args.seeds),
@@ -491,7 +477,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "train_seconds_total": train_seconds,
         "eval_seconds": eval_seconds,
         "wall_seconds": time.perf_counter() - start,
-        "load_average_end": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "load_average_end": load_average(),
     }
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=1))

@@ -32,14 +32,19 @@ from typing import Any
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
 
-from accuracy_nuscenes import Predictor, machine_info, model_predictor, shared_data_root  # noqa: E402
-
+from benchmarks._common import (  # noqa: E402
+    ROOT,
+    Predictor,
+    baseline_predictors,
+    describe_machine,
+    machine_info,
+    model_predictor,
+    shared_data_root,
+)
 from fim_env.scenes import AgentType, load_av2  # noqa: E402
-from fim_predictor.baselines import constant_velocity, lane_constant_velocity  # noqa: E402
 from fim_predictor.checkpoint import load_checkpoint  # noqa: E402
 from fim_predictor.data.dataset import collate_samples  # noqa: E402
 from fim_predictor.inference import load_predictor, scene_sample  # noqa: E402
@@ -78,7 +83,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, help="the shared argoverse2 folder (default: shared data)")
     parser.add_argument("--checkpoint", default="default", help="model (default: the shipped highway-env one)")
-    parser.add_argument("--out", type=Path, default=REPO / "runs" / "av2_smoke")
+    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "av2_smoke")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     start = time.perf_counter()
@@ -90,10 +95,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     modes = model.config.decoder.num_modes
     predictors: dict[str, Predictor] = {
         f"FiM (shipped highway-env model, K={modes})": model_predictor(model),
-        "constant velocity": lambda b: constant_velocity(b, num_modes=1),
-        f"constant velocity, {K} headings": lambda b: constant_velocity(b, num_modes=K),
-        "lane constant velocity": lambda b: lane_constant_velocity(b, num_modes=1),
-        f"lane constant velocity, {K} modes": lambda b: lane_constant_velocity(b, num_modes=K),
+        **baseline_predictors(K),
     }
     sets = targets(scene, config.future_steps)
     tables: dict[str, dict[str, dict[str, float]]] = {}
@@ -132,8 +134,8 @@ def render(results: dict[str, Any]) -> str:
     """The smoke tables as markdown."""
     m = results["machine"]
     lines = [
-        f"SMOKE RESULT (one AV2 scenario, {results['scenario_id']}; not an accuracy measurement). {m['date_utc']} UTC, "
-        f"{m['cpu']}, torch {m['torch']}, 1 thread, {results['seconds']:.1f} s. Shipped model "
+        f"SMOKE RESULT (one AV2 scenario, {results['scenario_id']}; not an accuracy measurement). {m['date']}, "
+        f"{describe_machine(m)}, {results['seconds']:.1f} s. Shipped model "
         f"({Path(results['checkpoint']).name}); last {results['history_steps_used']} history steps (2 s), scored "
         f"on the first {results['future_steps_scored']} of the 60 future steps (3 s of 6 s).",
     ]

@@ -24,11 +24,9 @@ It prints a markdown report (budgets included) and writes the raw figures as JSO
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 import math
 import os
-import platform
 import sys
 import time
 import warnings
@@ -40,7 +38,11 @@ from typing import Any
 import numpy as np
 import torch
 
-ENV_IDS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._common import HIGHWAY_ENVS, machine_line, utc_stamp  # noqa: E402
+
 TRAFFIC_GROUPS = (
     "fim (chosen)",
     "idm (same chosen, paired run)",
@@ -53,7 +55,7 @@ TRAFFIC_GROUPS = (
 class Budget:
     """Everything that sets the study's size (printed with the results)."""
 
-    env_ids: tuple[str, ...] = ENV_IDS
+    env_ids: tuple[str, ...] = HIGHWAY_ENVS
     online_seed: int = 0
     online_episodes: int = 3  # episodes 0.. of online_seed, per scenario type, generator-default lengths
     online_episode_seconds: float | None = None  # None: the generator's per-family default
@@ -256,8 +258,7 @@ def _f(value: float, digits: int = 2) -> str:
 def report(results: dict[str, Any], budget: Budget, meta: dict[str, Any]) -> str:
     """The markdown report."""
     lines = [
-        f"Checkpoint `{meta['checkpoint']}`; {meta['machine']}; {meta['date']}; wall time {meta['wall_s']:.0f} s "
-        f"(torch threads 1).",
+        f"Checkpoint `{meta['checkpoint']}`; {meta['machine']}; {meta['date']}; wall time {meta['wall_s']:.0f} s.",
         "",
     ]
     if "online" in results:
@@ -369,9 +370,8 @@ def main(argv: list[str] | None = None) -> int:
     results = run(parts, budget, fim, cv)
     meta = {
         "checkpoint": fim.source.removeprefix("checkpoint "),
-        "machine": f"{platform.machine()} {platform.system()}, {os.cpu_count()} CPU cores (shared), "
-        f"torch {torch.__version__}",
-        "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "machine": machine_line() + " (cores shared)",
+        "date": utc_stamp(),
         "wall_s": time.perf_counter() - start,
         "budget": asdict(budget),
     }

@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -31,9 +29,10 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
 
+from benchmarks._common import BENCHMARKS, ROOT, command_line, describe_machine, load_average, machine_info  # noqa: E402
 from fim_predictor.data.builder import build_dataset  # noqa: E402
 from fim_predictor.data.dataset import ShardDataset, collate_samples  # noqa: E402
 from fim_predictor.data.presets import preset  # noqa: E402
@@ -44,7 +43,7 @@ def scene_generation(scenes: int, workers: int, seed: int = 0) -> dict[str, Any]
     """Run ``highway_scenes_speed.py`` and return its command and output table."""
     cmd = [
         sys.executable,
-        str(ROOT / "benchmarks" / "highway_scenes_speed.py"),
+        str(BENCHMARKS / "highway_scenes_speed.py"),
         "--scenes",
         str(scenes),
         "--workers",
@@ -147,9 +146,7 @@ def to_markdown(results: dict[str, Any]) -> str:
     lines = [
         "### Data speed (benchmarks/data_speed.py)",
         "",
-        f"{m['date']}, {m['cpu']} ({m['cpu_count']} CPUs), torch {m['torch']} ({m['threads']} threads); load "
-        f"average {m['load_average']:.2f} at start, {m['load_average_end']:.2f} at the end. Command: "
-        f"`{results['command']}`.",
+        f"{m['date']}, {describe_machine(m)}. Command: `{results['command']}`.",
         "",
         f"highway-env scene generation (`{gen['command']}`; process start included):",
         "",
@@ -190,22 +187,12 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="markdown file (raw figures in the .json next to it)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from model_speed import cpu_name, load_average
-
     scenes = args.scenes or (20 if args.quick else 100)
     episodes = args.episodes or (2 if args.quick else 6)
     results: dict[str, Any] = {
-        "machine": {
-            "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
-            "cpu": cpu_name(),
-            "cpu_count": os.cpu_count(),
-            "torch": torch.__version__,
-            "threads": torch.get_num_threads(),
-            "load_average": load_average(),
-        },
+        "machine": machine_info(),
         "options": {"scenes": scenes, "episodes": episodes, "build_workers": args.build_workers, "draws": args.draws},
-        "command": "python benchmarks/data_speed.py " + " ".join(sys.argv[1:]),
+        "command": command_line(__file__),
     }
     results["generation"] = scene_generation(scenes, args.gen_workers)
     with tempfile.TemporaryDirectory(prefix="fim_data_speed_") as tmp:

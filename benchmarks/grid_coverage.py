@@ -18,16 +18,19 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from datetime import UTC, datetime
+from pathlib import Path
 
 import numpy as np
 
-from fim_env.geometry import to_local
-from fim_env.grid import GridSpec, demo_path, rasterize_path
-from fim_env.scenes import HighwayConfig, generate_scenes
-from fim_predictor.data.presets import PRESETS
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
 
-ENVS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
+from benchmarks._common import HIGHWAY_ENVS, utc_stamp  # noqa: E402
+from fim_env.geometry import to_local  # noqa: E402
+from fim_env.grid import GridSpec, demo_path, rasterize_path  # noqa: E402
+from fim_env.scenes import HighwayConfig, generate_scenes  # noqa: E402
+from fim_predictor.data.presets import PRESETS  # noqa: E402
+
 # (name, grid, plan horizon): the presets, and a longer grid for a 6 s horizon at highway speeds
 GRIDS: dict[str, tuple[GridSpec, int]] = {
     "highway_2m (before)": (PRESETS["highway_2m"].grid, PRESETS["highway_2m"].plan_horizon),
@@ -39,7 +42,7 @@ GRIDS: dict[str, tuple[GridSpec, int]] = {
 def focal_futures(future_seconds: float, episodes: int, seed: int) -> list[np.ndarray]:
     """``[T, 2]`` future of each window's focal agent in its own frame (valid steps only)."""
     out = []
-    for k, env_id in enumerate(ENVS):
+    for k, env_id in enumerate(HIGHWAY_ENVS):
         config = HighwayConfig(env_id=env_id, future_seconds=future_seconds, maneuver_focal_prob=0.25)
         for scene in generate_scenes(config, seed=seed + k, num_episodes=episodes):
             f, cur = scene.focal_index, scene.current_index
@@ -94,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         shares = " | ".join(f"{100 * r[k]:.1f}%" for k in ("endpoint_outside", "demo_clipped", "demo_on_edge"))
         moves = f"{r['moves_median']:.0f} / {r['moves_p95']:.0f}"
         print(f"| {r['future_s']:.0f} s | {r['grid']} | {r['cells']} | {r['samples']} | {shares} | {moves} |")
-    print(json.dumps({"date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"), "rows": rows}))
+    print(json.dumps({"date": utc_stamp(), "rows": rows}))
     return 0
 
 

@@ -10,16 +10,18 @@ constant-velocity FDE and miss rate (FDE > 2 m) of the focal agent over the futu
 from __future__ import annotations
 
 import argparse
-import os
-import platform
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from fim_env.geometry import wrap_angle
-from fim_env.scenes.highway import HighwayConfig, focal_lane_changed, generate_many
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
 
-ENVS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
+from benchmarks._common import HIGHWAY_ENVS, machine_line  # noqa: E402
+from fim_env.geometry import wrap_angle  # noqa: E402
+from fim_env.scenes.highway import HighwayConfig, focal_lane_changed, generate_many  # noqa: E402
 
 
 def focal_turned(scene, threshold_deg: float = 20.0) -> bool:
@@ -39,11 +41,11 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=200, help="scenes per env")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--envs", nargs="+", default=list(ENVS))
+    parser.add_argument("--envs", nargs="+", default=list(HIGHWAY_ENVS))
     parser.add_argument("--maneuver-prob", type=float, default=None, help="override maneuver_focal_prob")
     parser.add_argument("--vehicles", type=int, nargs=2, default=None, help="highway vehicles_count range")
     args = parser.parse_args()
-    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, workers={args.workers}")
+    print(f"{machine_line()}, workers={args.workers}")
     header = f"{'env':18s} {'scenes':>6s} {'sec':>6s} {'scenes/s':>8s} {'agents':>6s} {'lanechg':>7s} {'turn':>6s}"
     header += f" {'either':>6s} {'cvFDE':>6s} {'miss':>6s} {'crash/ep':>8s}"
     print(header)

@@ -16,7 +16,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
 import subprocess
 import sys
@@ -31,8 +30,10 @@ if "--threads" in sys.argv:  # must be set before numpy / torch start their thre
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
 
+from benchmarks._common import ROOT, append_results, machine_line, utc_stamp  # noqa: E402
 from fim_irl import (  # noqa: E402
     MOVES_8,
     maxent_irl_loss,
@@ -284,8 +285,7 @@ def conditioning_table(repeats: int) -> str:
 
 
 MEMORY_CHILD = r"""
-import resource, sys, torch
-sys.path.insert(0, {root!r})
+import resource, torch
 from fim_irl import soft_value_iteration, state_visitation, maxent_irl_loss, sample_rollouts
 def hwm():  # peak RSS in kB: VmHWM (reset by exec, unlike ru_maxrss, which a child inherits)
     try:
@@ -308,8 +308,9 @@ print(base / 1024, peak / 1024, res.solver)
 
 
 def memory_128() -> tuple[float, float, str]:
-    out = subprocess.run(
-        [sys.executable, "-c", MEMORY_CHILD.format(root=str(Path(__file__).resolve().parents[1]))],
+    out = subprocess.run(  # in the repository root: `python -c` imports this checkout's fim_irl from there
+        [sys.executable, "-c", MEMORY_CHILD],
+        cwd=ROOT,
         capture_output=True,
         text=True,
         check=True,
@@ -328,18 +329,11 @@ def main() -> None:
     args = ap.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    threads = torch.get_num_threads()
-    from model_speed import cpu_name
-
-    cpu = cpu_name()
     header = (
-        f"{datetime.date.today().isoformat()}, {os.cpu_count()}-core CPU ({cpu}), torch {torch.__version__} "
-        f"with {threads} intra-op threads, numpy {np.__version__} (BLAS threads: "
-        f"{os.environ.get('OPENBLAS_NUM_THREADS', 'default')}); batch {B}, horizon {T}, {A} actions, "
+        f"{utc_stamp()}, {machine_line()} at start (other jobs shared the cores), numpy {np.__version__} (BLAS "
+        f"threads: {os.environ.get('OPENBLAS_NUM_THREADS', 'default')}); batch {B}, horizon {T}, {A} actions, "
         "float32 (fim_irl) vs float64 (reference); fastest of repeated runs (shared machine)."
     )
-    if hasattr(os, "getloadavg"):
-        header += f" Load average at start: {os.getloadavg()[0]:.1f} (other jobs shared the cores)."
     print(header, file=sys.stderr)
     h2h = "\n".join(
         [
@@ -392,10 +386,7 @@ def main() -> None:
     )
     print(text)
     if args.write:
-        path = Path(__file__).resolve().parent / "RESULTS.md"
-        with open(path, "a") as fh:  # append: other benchmarks write their own sections
-            fh.write("\n" + text)
-        print(f"appended to {path}", file=sys.stderr)
+        print(f"appended to {append_results(text)}", file=sys.stderr)
 
 
 if __name__ == "__main__":

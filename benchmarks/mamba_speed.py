@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import datetime
-import os
 import statistics
 import sys
 import time
@@ -31,16 +29,15 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
 
 from mambapy.mamba import Mamba as PyMamba  # noqa: E402
 from mambapy.mamba import MambaConfig as PyMambaConfig  # noqa: E402
 from mambapy.pscan import pscan  # noqa: E402
 
+from benchmarks._common import append_results, machine_line, utc_stamp  # noqa: E402
 from fim_predictor.model import Mamba, MambaConfig, load_mambapy_state_dict, selective_scan  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from model_speed import cpu_name  # noqa: E402
 
 D_MODEL, N_LAYERS, D_STATE, EXPAND = 128, 4, 16, 2
 BATCH, SEQ = 64 * 6, 62
@@ -185,10 +182,8 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     threads = torch.get_num_threads()
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     head = (
-        f"{datetime.date.today().isoformat()}, {os.cpu_count()}-core CPU ({cpu_name()}), torch {torch.__version__} "
-        f"with {threads} intra-op thread(s), load average {load:.1f} at start (other processes were running: "
+        f"{utc_stamp()}, {machine_line()} at start (other processes were running: "
         f"ratios from interleaved runs are the figures to read). 4-layer stack, d_model {D_MODEL}, d_state "
         f"{D_STATE}, expand {EXPAND}, batch {BATCH} (64 scenes x 6 modes), sequence {SEQ}, float32; one step = "
         f"forward + mean-square loss + backward."
@@ -202,12 +197,8 @@ def main() -> None:
         print(st, flush=True)
         parts += ["", st]
     if args.write:
-        path = Path(__file__).resolve().parent / "RESULTS.md"
-        title = "## Mamba selective scan (benchmarks/mamba_speed.py)"
-        prev = path.read_text() if path.exists() else ""
-        text = ("" if title in prev else title + "\n\n") + f"### {threads} thread(s)\n\n" + "\n".join(parts) + "\n"
-        with path.open("a") as f:  # append only: other sections may be written by other benchmarks
-            f.write(("\n" if prev.strip() else "") + text)
+        text = f"### {threads} thread(s)\n\n" + "\n".join(parts)
+        append_results(text, title="## Mamba selective scan (benchmarks/mamba_speed.py)")
 
 
 if __name__ == "__main__":

@@ -32,10 +32,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
-import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -49,8 +46,10 @@ from typing import Any
 import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
 
+from benchmarks._common import HIGHWAY_ENVS, command_line, describe_machine, load_average, machine_info  # noqa: E402
 from fim_env.sample import SampleConfig, build_sample  # noqa: E402
 from fim_env.scenes.scene import Scene  # noqa: E402
 from fim_predictor.data.dataset import Batch, collate_samples  # noqa: E402
@@ -58,7 +57,6 @@ from fim_predictor.data.presets import preset  # noqa: E402
 from fim_predictor.model.config import FiMConfig, GridConfig, preset_config  # noqa: E402
 from fim_predictor.model.fim import FiMModel  # noqa: E402
 
-ENVS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 #: Stages in forward order (scopes ``fim/<name>``); ``mamba`` is nested in ``mode_decoder``.
 STAGES = (
     "check_batch",
@@ -79,39 +77,6 @@ TRAIN_PHASES = ("forward", "loss", "backward", "optimizer")
 
 
 # ------------------------------------------------------------------------------------------------ machine
-def cpu_name() -> str:
-    """The CPU model name (``/proc/cpuinfo``), or what :mod:`platform` knows."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def load_average() -> float:
-    """The 1-minute load average (``nan`` where the OS does not tell)."""
-    return os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-
-
-def machine_info(device: torch.device) -> dict[str, Any]:
-    """Date, CPU, cores, torch version and threads, the GPU name and the load average now."""
-    info: dict[str, Any] = {
-        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
-        "cpu": cpu_name(),
-        "cpu_count": os.cpu_count(),
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
-        "device": str(device),
-        "load_average": load_average(),
-        "python": platform.python_version(),
-    }
-    if device.type == "cuda":
-        info["gpu"] = torch.cuda.get_device_name(device)
-    return info
-
-
 def synchronize(device: torch.device) -> None:
     """Wait for the device's queued work (no-op on CPU)."""
     if device.type == "cuda":
@@ -123,7 +88,7 @@ def highway_scenes(num_scenes: int, *, seed: int = 0, episode_seconds: float = 8
     """``num_scenes`` highway-env scenes from the four envs in turn (episode ``e`` uses env ``e % 4``)."""
     from fim_env.scenes.highway import HighwayConfig, generate_many
 
-    configs = [HighwayConfig(env_id=env, episode_seconds=episode_seconds) for env in ENVS]
+    configs = [HighwayConfig(env_id=env, episode_seconds=episode_seconds) for env in HIGHWAY_ENVS]
     return generate_many(configs, seed=seed, num_scenes=num_scenes, workers=1)
 
 
@@ -818,9 +783,7 @@ def to_markdown(results: dict[str, Any], command: str = "") -> str:
     lines = [
         f"### FiM vs Vanilla speed ({m['device']})",
         "",
-        f"{m['date']}, {m['cpu']} ({m['cpu_count']} CPUs){', ' + m['gpu'] if 'gpu' in m else ''}, torch {m['torch']}"
-        f" with {m['threads']} intra-op thread(s); load average {m['load_average']:.2f} at start, "
-        f"{m.get('load_average_end', float('nan')):.2f} at the end; {results['scenes']} highway-env scenes "
+        f"{m['date']}, {describe_machine(m)}; {results['scenes']} highway-env scenes "
         f"(seed {results['options']['seed']}); total {results.get('seconds', 0):.0f} s."
         + (f" Command: `{command}`." if command else ""),
         "",
@@ -981,8 +944,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         seed=args.seed,
     )
     results = run_study(opts)
-    command = "python benchmarks/model_speed.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    text = to_markdown(results, command.strip())
+    text = to_markdown(results, command_line(__file__, argv))
     print(text)
     if args.out is not None:
         args.out.write_text(text + "\n")

@@ -27,10 +27,8 @@ cell path against the ground-truth future (``fim_env.wrappers.path_errors``). Ma
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import itertools
-import os
-import platform
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -39,7 +37,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._common import append_results, machine_line, utc_stamp  # noqa: E402
+
 SECTION = "## SB3 agents on FiM-Grid-v0 (benchmarks/sb3_learned_reward.py)"
 WINDOW = 7
 
@@ -328,8 +330,8 @@ def main(argv: list[str] | None = None) -> str:
         [
             f"{SECTION}{' (--quick)' if q else ''}",
             "",
-            f"{dt.date.today().isoformat()}, {platform.machine()} {os.cpu_count()}-core CPU (shared with other jobs), "
-            f"torch {torch.__version__} 1 thread; {len(train_paths)} training / {len(eval_paths)} held-out "
+            f"{utc_stamp()}, {machine_line()} (cores shared with other jobs); {len(train_paths)} training / "
+            f"{len(eval_paths)} held-out "
             f"highway-v0 scenes (seed {args.seed}), 32 x 32 cells of 2 m, horizon {args.horizon}, observation "
             f"'dict' (window {WINDOW}); single = one held-out scene, multi = trained over the training scenes "
             f"({args.envs} SubprocVecEnv workers, one scene per reset), scored on the held-out ones. Learned reward: "
@@ -343,8 +345,7 @@ def main(argv: list[str] | None = None) -> str:
     )
     print(text)
     if not args.no_append:
-        with RESULTS.open("a") as fh:
-            fh.write("\n" + text)
+        append_results(text)
     return text
 
 

@@ -24,12 +24,14 @@ import sys
 import tarfile
 import tempfile
 import time
-from datetime import UTC, datetime
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
+    sys.path.append(str(Path(__file__).resolve().parents[1]))  # appended: a worker's PYTHONPATH comes first
+
+from benchmarks._common import HIGHWAY_ENVS, ROOT, machine_info  # noqa: E402
+
 BEFORE_COMMIT = "eb55ba3"  # main on 2026-12-16, before issue 13
-ENVS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 
 
 # ------------------------------------------------------------------------------------------------- the worker
@@ -54,7 +56,8 @@ def worker(root: Path, scenes: int, overrides: list[str]) -> None:
     sample_cfg = model_cfg.sample_config(dataclasses.replace(preset(model_cfg.data_preset), **config["data"]["sample"]))
     samples = []
     for k in range(scenes):
-        scene = next(iter(generate_scenes(HighwayConfig(env_id=ENVS[k % 4]), seed=5000 + k, num_episodes=1)), None)
+        highway = HighwayConfig(env_id=HIGHWAY_ENVS[k % len(HIGHWAY_ENVS)])
+        scene = next(iter(generate_scenes(highway, seed=5000 + k, num_episodes=1)), None)
         if scene is not None:
             samples.append(build_sample(scene, scene.focal_index, sample_cfg))
     size = int(config["train"]["batch_size"])
@@ -140,8 +143,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker is not None:
         worker(args.worker, args.scenes, args.set)
         return 0
-    from model_speed import cpu_name  # this folder is on sys.path when run as a script
-
     with tempfile.TemporaryDirectory() as tmp:
         before_code = export_revision(args.before, Path(tmp))
         workers = {
@@ -160,10 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                 proc.stdin.close()
                 proc.wait()
     result = {
-        "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-        "cpu": cpu_name(),
-        "cores": os.cpu_count(),
-        "load_average_1min": os.getloadavg()[0],
+        "machine": machine_info(git=True),
         "before": args.before,
         "now_overrides": args.set,
         "rounds": args.rounds,

@@ -1,6 +1,6 @@
 """Finite-horizon soft value iteration and state visitation on batched grid MDPs.
 
-The MDP (see ``DESIGN.md``, "The grid MDP"): ``B`` independent scenes, each an ``H x W`` grid; a state is a cell
+The MDP (see ``docs/design.md``, "The grid MDP"): ``B`` independent scenes, each an ``H x W`` grid; a state is a cell
 ``(i, j)`` (row, col; see :mod:`fim_irl.moves`); the actions are a move set (default :data:`MOVES_8`, 9 actions
 with stay = 0); a move is allowed iff its target is on the grid and enterable (``valid``). A path of ``T`` moves
 visits ``T + 1`` cells ``s_0 .. s_T`` and earns ``sum_t R(s_t)``; its MaxEnt probability is

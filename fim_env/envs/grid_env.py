@@ -1,6 +1,6 @@
 """``FiM-Grid-v0``: one target agent of a driving scene moving on FiM's grid MDP.
 
-The MDP (``DESIGN.md``, "The grid MDP"): states are cells ``(i, j)`` of a :class:`~fim_env.grid.GridSpec` in
+The MDP (``docs/design.md``, "The grid MDP"): states are cells ``(i, j)`` of a :class:`~fim_env.grid.GridSpec` in
 the target-centric frame of the scene's current step (origin at the target, +x along its heading; ``i`` forward,
 ``j`` left); actions index a move set (default :data:`fim_irl.MOVES_8`: 9 actions, 0 = stay); dynamics are
 :func:`fim_irl.moves.step_cells` (an off-grid or blocked move leaves the agent in place and
