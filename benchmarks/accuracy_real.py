@@ -85,7 +85,7 @@ from fim_env.errors import FiMDataError  # noqa: E402
 from fim_env.sample import SampleConfig, build_sample  # noqa: E402
 from fim_env.scenes import AgentType, Scene  # noqa: E402
 from fim_predictor.checkpoint import load_model  # noqa: E402
-from fim_predictor.data.builder import FORMAT_VERSION, config_to_dict, sample_problem, stack_samples  # noqa: E402
+from fim_predictor.data.builder import FORMAT_VERSION, sample_config_to_dict, sample_problem, stack_samples  # noqa: E402
 from fim_predictor.data.dataset import ShardDataset  # noqa: E402
 from fim_predictor.data.sources import SourceOptions, unit_scenes  # noqa: E402
 from fim_predictor.submissions._io import atomic_write  # noqa: E402
@@ -471,7 +471,7 @@ def write_windows(windows: Sequence[Window], config: SampleConfig, parent: Path,
     header = {
         "format_version": FORMAT_VERSION,
         "options": {"benchmark": "benchmarks/accuracy_real.py", "windows": [w.key() for w in windows]},
-        "sample_config": config_to_dict(config),
+        "sample_config": sample_config_to_dict(config),
     }
     text = json.dumps(header, sort_keys=True)
     out = parent / f"{name}_{hashlib.sha1(text.encode()).hexdigest()[:10]}"

@@ -4,7 +4,8 @@ File layout (``FORMAT``)::
 
     b"FIMCKPT1\\n" + <64 hex chars: sha256 of the payload> + b"\\n" + <payload: torch.save of a plain dict>
 
-The payload holds only tensors and plain containers (the model config as a dict, see :func:`config_to_dict`), so
+The payload holds only tensors and plain containers (the model config as a dict, see :func:`model_config_to_dict`,
+in the layout ``CONFIG_LAYOUT``), so
 it is read back with ``torch.load(weights_only=True)``: loading a checkpoint never runs pickled code. The hash
 is checked before the payload is unpickled, so a truncated or corrupted file is reported as such.
 
@@ -48,15 +49,23 @@ __all__ = [
     "Checkpoint",
     "CheckpointError",
     "CheckpointWriteError",
+    "CONFIG_LAYOUT",
     "config_diff",
-    "config_from_dict",
-    "config_to_dict",
     "load_checkpoint",
     "load_model",
+    "migrate_config_dict",
+    "model_config_from_dict",
+    "model_config_to_dict",
     "save_checkpoint",
 ]
 
 FORMAT = "fim-checkpoint/1"
+CONFIG_LAYOUT = 2
+"""Layout of the stored model config dict (the payload's ``config_layout``; a checkpoint without one has layout 1).
+
+1: ``decoder.num_proposal_queries`` holds the resolved number (the training rollouts where it was not set).
+2: it holds the setting (None: the training rollouts, see ``FiMConfig.num_proposal_queries``).
+"""
 _MAGIC = b"FIMCKPT1\n"
 _HEADER_LEN = len(_MAGIC) + 64 + 1
 _SUB_CONFIGS: dict[str, type] = {
@@ -123,15 +132,15 @@ class Checkpoint:
 
 
 # ------------------------------------------------------------------------------------------------ config dicts
-def config_to_dict(config: FiMConfig) -> dict[str, Any]:
-    """The init fields of a :class:`FiMConfig` (and its sub-configs) as a plain, YAML/JSON-able dict.
+def model_config_to_dict(config: FiMConfig) -> dict[str, Any]:
+    """The fields of a :class:`FiMConfig` (and its sub-configs) as a plain, YAML/JSON-able dict.
 
-    Derived fields (``init=False``) are left out; tuples become lists.
+    Settings only (derived values are properties); tuples become lists. The layout is :data:`CONFIG_LAYOUT`.
     """
 
     def plain(obj: Any) -> Any:
         if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-            return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
+            return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
         if isinstance(obj, (tuple, list)):
             return [plain(v) for v in obj]
         return obj
@@ -150,15 +159,26 @@ LEGACY_VALUES: dict[str, dict[str, Any]] = {
 }
 
 
-def migrate_config_dict(data: Any) -> Any:
-    """A stored model config dict with the keys it predates set to their :data:`LEGACY_VALUES` (a copy).
+def migrate_config_dict(data: Any, layout: int = 1) -> Any:
+    """A stored model config dict in the current layout, the keys it predates set to their :data:`LEGACY_VALUES`.
 
-    Checkpoints store every init field of their version's config, so a missing key means the checkpoint is older
-    than the option; filling it with the behaviour it was trained with keeps its predictions unchanged.
+    Checkpoints store every field of their version's config, so a missing key means the checkpoint is older
+    than the option; filling it with the behaviour it was trained with keeps its predictions unchanged. A dict
+    of layout 1 (see :data:`CONFIG_LAYOUT`) stored ``decoder.num_proposal_queries`` resolved: where it equals
+    the training rollouts (what an unset value resolved to) it becomes None, which builds the same model.
+
+    Args:
+        data: The stored dict (returned as it is when not a mapping; the caller's dict is not changed).
+        layout: Its :data:`CONFIG_LAYOUT` (1 for a checkpoint that records none).
+
+    Returns:
+        A migrated copy.
     """
     if not isinstance(data, dict):
         return data
     out = dict(data)
+    if layout < 2:
+        out = _unresolve_proposal_queries(out)
     for name, legacy in LEGACY_VALUES.items():
         sub = out.get(name)
         if not isinstance(sub, dict):
@@ -170,6 +190,17 @@ def migrate_config_dict(data: Any) -> Any:
             sub.setdefault(key, value)
         out[name] = sub
     return out
+
+
+def _unresolve_proposal_queries(data: dict[str, Any]) -> dict[str, Any]:
+    """Layout 1 -> 2: a ``decoder.num_proposal_queries`` equal to the training rollouts becomes None (unset)."""
+    decoder, qirl = data.get("decoder"), data.get("qirl")
+    if not isinstance(decoder, dict) or not isinstance(qirl, dict):
+        return data
+    rollouts = qirl.get("num_rollouts_train", QIRLConfig.num_rollouts_train)
+    if decoder.get("num_proposal_queries") is not None and decoder["num_proposal_queries"] == rollouts:
+        data["decoder"] = {**decoder, "num_proposal_queries": None}
+    return data
 
 
 # The largest value of each size field of a model config read from a file (a checkpoint or a training config),
@@ -240,8 +271,10 @@ def check_config_values(config: FiMConfig) -> None:
     walk(config, "")
 
 
-def config_from_dict(data: dict[str, Any]) -> FiMConfig:
-    """Rebuild a :class:`FiMConfig` from :func:`config_to_dict` output (or a partial dict: missing = default).
+def model_config_from_dict(data: dict[str, Any]) -> FiMConfig:
+    """Rebuild a :class:`FiMConfig` from :func:`model_config_to_dict` output (or a partial dict: missing = default).
+
+    The dict must be in the current layout (a stored one goes through :func:`migrate_config_dict` first).
 
     Raises:
         ValueError: For an unknown key (naming it and the valid ones), an invalid value, or a size beyond
@@ -250,7 +283,7 @@ def config_from_dict(data: dict[str, Any]) -> FiMConfig:
     if not isinstance(data, dict):
         raise ValueError(f"a model config must be a mapping, got {type(data).__name__}")
     kwargs: dict[str, Any] = {}
-    top = {f.name for f in dataclasses.fields(FiMConfig) if f.init}
+    top = {f.name for f in dataclasses.fields(FiMConfig)}
     for key, value in data.items():
         if key not in top:
             raise ValueError(f"unknown model config key {key!r}; valid keys: {sorted(top)}")
@@ -273,7 +306,7 @@ def _sub_from_dict(name: str, value: Any) -> Any:
     if name == "decoder" and "cv_anchor" in values:  # the boolean that ``anchor`` replaced
         cv = values.pop("cv_anchor")
         values.setdefault("anchor", "cv" if cv else "none")
-    valid = {f.name for f in dataclasses.fields(cls) if f.init}
+    valid = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - valid)
     if unknown:
         raise ValueError(f"unknown model config key(s) {[f'{name}.{k}' for k in unknown]}; valid: {sorted(valid)}")
@@ -287,7 +320,11 @@ def _sub_from_dict(name: str, value: Any) -> Any:
 
 
 def config_diff(a: FiMConfig, b: FiMConfig) -> list[str]:
-    """Dotted names of the fields where two model configs differ, e.g. ``["grid.height", "hidden_size"]``."""
+    """Dotted names of the fields where two model configs differ, e.g. ``["grid.height", "hidden_size"]``.
+
+    ``decoder.num_proposal_queries`` is compared resolved (:attr:`FiMConfig.num_proposal_queries`): unset and set to
+    the training rollouts build the same model.
+    """
 
     def flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -298,15 +335,23 @@ def config_diff(a: FiMConfig, b: FiMConfig) -> list[str]:
                 out[f"{prefix}{k}"] = v
         return out
 
-    fa, fb = flat(config_to_dict(a)), flat(config_to_dict(b))
+    fa, fb = flat(_resolved_dict(a)), flat(_resolved_dict(b))
     return sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
+
+
+def _resolved_dict(config: FiMConfig) -> dict[str, Any]:
+    """:func:`model_config_to_dict` with ``decoder.num_proposal_queries`` resolved (for comparisons)."""
+    out = model_config_to_dict(config)
+    out["decoder"]["num_proposal_queries"] = config.num_proposal_queries
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------- saving
 def _payload(checkpoint: Checkpoint) -> dict[str, Any]:
     return {
         "format": FORMAT,
-        "config": config_to_dict(checkpoint.config),
+        "config": model_config_to_dict(checkpoint.config),
+        "config_layout": CONFIG_LAYOUT,
         "model_state": {k: v.detach().cpu() for k, v in checkpoint.model_state.items()},
         "step": int(checkpoint.step),
         "epoch": int(checkpoint.epoch),
@@ -427,7 +472,10 @@ def load_checkpoint(path: str | os.PathLike[str], *, map_location: str | torch.d
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"checkpoint {p} has format {found!r}, expected {FORMAT!r}")
     try:
-        config = config_from_dict(migrate_config_dict(payload["config"]))
+        layout = int(payload.get("config_layout", 1))
+        if layout > CONFIG_LAYOUT:
+            raise ValueError(f"its model config has layout {layout}; this toolkit reads up to {CONFIG_LAYOUT}")
+        config = model_config_from_dict(migrate_config_dict(payload["config"], layout))
         return Checkpoint(
             config=config,
             model_state=dict(payload["model_state"]),
@@ -463,7 +511,7 @@ def load_model(
     if config is not None:
         diff = config_diff(config, checkpoint.config)
         if diff:
-            a, b = config_to_dict(config), config_to_dict(checkpoint.config)
+            a, b = _resolved_dict(config), _resolved_dict(checkpoint.config)
             shown = ", ".join(f"{k} (requested {_get(a, k)!r}, checkpoint {_get(b, k)!r})" for k in diff[:10])
             raise CheckpointError(f"checkpoint {path} was trained with another model config: {shown}")
     model = FiMModel(checkpoint.config)

@@ -42,13 +42,13 @@ from fim_predictor.data.builder import sample_problem
 from fim_predictor.data.dataset import Batch, ShardDataset, collate_samples
 from fim_predictor.inference import (
     Predictions,
-    check_data_compatible,
     load_predictor,
     resolve_device,
     rollout_generator,
     run_model,
 )
 from fim_predictor.metrics import ArgoverseAccumulator, CalibrationAccumulator, NuScenesAccumulator, format_table
+from fim_predictor.model.contract import check_compatible
 from fim_predictor.model.fim import FiMModel
 from fim_predictor.submissions import FORMATS
 from fim_predictor.submissions._io import atomic_write_json, check_output_file
@@ -304,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         device = resolve_device(args.device)
         dataset = open_split(args.data, args.split)
         model, path = load_predictor(args.checkpoint, device)
-        check_data_compatible(model.config, dataset.config, where=f"the data in {dataset.root}")
+        check_compatible(model.config, dataset.config, where=f"the data in {dataset.root}")
         if args.k > model.config.decoder.num_modes:
             modes = model.config.decoder.num_modes
             print(f"note: --k {args.k} > the model's {modes} modes: all {modes} are used", file=sys.stderr)

@@ -20,14 +20,12 @@ from fim_env.geometry import to_world
 from fim_env.sample import SampleConfig, TargetSample, build_sample
 from fim_env.scenes.scene import Scene
 from fim_predictor.data.dataset import Batch, collate_samples
-from fim_predictor.model.config import FiMConfig
 from fim_predictor.model.fim import FiMModel
 from fim_predictor.model.output import FiMOutput
 
 __all__ = [
     "TRAIN_HINT",
     "Predictions",
-    "check_data_compatible",
     "iterate_batches",
     "load_predictor",
     "resolve_checkpoint",
@@ -89,35 +87,6 @@ def load_predictor(value: str | os.PathLike[str] | None, device: str | torch.dev
 
     path = resolve_checkpoint(value)
     return load_model(path, device=resolve_device(device)), path
-
-
-def check_data_compatible(config: FiMConfig, data: SampleConfig, *, where: str = "the data") -> None:
-    """Check that samples built with ``data`` fit a model made with ``config``.
-
-    Raises:
-        ValueError: Naming each differing setting (grid, agent cell, history/future steps, planning horizon,
-            occupancy frames, long future).
-    """
-    want = config.sample_config(data)
-    checks = [
-        ("history_steps", want.history_steps, data.history_steps),
-        ("future_steps", want.future_steps, data.future_steps),
-    ]
-    if config.uses_grid:
-        g, d = want.grid, data.grid
-        checks.append(("grid (H, W, d)", (g.height, g.width, g.resolution), d and (d.height, d.width, d.resolution)))
-        checks.append(("grid.agent_cell", g.agent_cell, d and d.agent_cell))
-    if config.use_ogm:
-        checks.append(("ogm_steps", want.ogm_steps, data.ogm_steps))
-    if config.reasoner == "qirl":
-        checks.append(("plan_horizon", want.plan_horizon, data.plan_horizon))
-        checks.append(("demo_future_steps", want.demo_future_steps, data.demo_future_steps))
-    bad = [f"{name}: model {a}, data {b}" for name, a, b in checks if a != b]
-    if bad:
-        raise ValueError(
-            f"the checkpoint's model config does not match {where}: {'; '.join(bad)}. Rebuild the data with the "
-            "model's sample settings (FiMConfig.sample_config) or use a checkpoint trained on this data"
-        )
 
 
 def rollout_generator(model: FiMModel, seed: int | None = None) -> torch.Generator:

@@ -14,10 +14,10 @@ from fim_predictor.checkpoint import (
     CheckpointError,
     CheckpointWriteError,
     config_diff,
-    config_from_dict,
-    config_to_dict,
     load_checkpoint,
     load_model,
+    model_config_from_dict,
+    model_config_to_dict,
     save_checkpoint,
 )
 from fim_predictor.model import FiMModel, preset_config
@@ -50,15 +50,15 @@ def _checkpoint(step: int = 3) -> tuple[Checkpoint, FiMModel]:
 @pytest.mark.parametrize("name", ["highway", "av2", "nuscenes"])
 def test_config_dict_round_trip(name: str) -> None:
     config = preset_config(name)
-    assert config_from_dict(config_to_dict(config)) == config
+    assert model_config_from_dict(model_config_to_dict(config)) == config
     assert config_diff(config, config) == []
 
 
-def test_config_from_dict_rejects_unknown_keys() -> None:
+def test_model_config_from_dict_rejects_unknown_keys() -> None:
     with pytest.raises(ValueError, match="hidden"):
-        config_from_dict({"hiden_size": 3})
+        model_config_from_dict({"hiden_size": 3})
     with pytest.raises(ValueError, match="grid.heigth"):
-        config_from_dict({"grid": {"heigth": 3}})
+        model_config_from_dict({"grid": {"heigth": 3}})
 
 
 def test_round_trip_and_load_model(tmp_path) -> None:
@@ -209,3 +209,90 @@ def test_config_sizes_are_bounded_before_a_model_is_built(tmp_path, monkeypatch,
     monkeypatch.setattr(ckpt, "FiMModel", no_model)
     with pytest.raises(CheckpointError, match=f"big.pt is malformed: (model config )?{message}"):
         load_model(path)
+
+
+def _stored_payload(path) -> dict:
+    """The payload of a checkpoint file (as :func:`load_checkpoint` reads it, without the checks)."""
+    import io
+
+    raw = path.read_bytes()
+    return torch.load(io.BytesIO(raw[ckpt._HEADER_LEN :]), weights_only=True)
+
+
+def _write_payload(path, payload: dict) -> None:
+    import hashlib
+    import io
+
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    data = buffer.getvalue()
+    path.write_bytes(ckpt._MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
+
+
+def test_new_checkpoints_store_settings_in_the_current_layout(tmp_path) -> None:
+    ck, _ = _checkpoint()
+    payload = _stored_payload(save_checkpoint(tmp_path / "a.pt", ck))
+    assert payload["config_layout"] == ckpt.CONFIG_LAYOUT == 2
+    assert payload["config"] == model_config_to_dict(ck.config)
+    assert payload["config"]["decoder"]["num_proposal_queries"] is None  # unset: derived, not written back
+    assert "future_steps" not in payload["config"]["decoder"] and "horizon" not in payload["config"]["qirl"]
+
+
+def test_a_checkpoint_in_the_old_layout_loads_to_the_same_config_and_predictions(tmp_path) -> None:
+    ck, model = _checkpoint()
+    new = save_checkpoint(tmp_path / "new.pt", ck)
+    payload = _stored_payload(new)
+    # layout 1 (no config_layout): FiMConfig wrote the resolved proposal queries back into the decoder
+    del payload["config_layout"]
+    payload["config"]["decoder"]["num_proposal_queries"] = ck.config.qirl.num_rollouts_train
+    old = tmp_path / "old.pt"
+    _write_payload(old, payload)
+    assert load_checkpoint(old).config == ck.config == load_checkpoint(new).config
+    batch = tiny_batch(ck.config, scenes=1, targets=2)
+    a, b = load_model(old), load_model(new)
+    assert a.state_dict().keys() == b.state_dict().keys()
+    for x, y in ((a, b), (a, model.eval())):
+        ox = x(batch, generator=torch.Generator().manual_seed(1))
+        oy = y(batch, generator=torch.Generator().manual_seed(1))
+        assert torch.equal(ox.trajectories, oy.trajectories) and torch.equal(ox.probabilities, oy.probabilities)
+    # a layout-1 value other than the rollouts was set by hand: it stays
+    payload["config"]["decoder"]["num_proposal_queries"] = 5
+    _write_payload(old, payload)
+    assert load_checkpoint(old).config.decoder.num_proposal_queries == 5
+    payload["config_layout"] = ckpt.CONFIG_LAYOUT + 1
+    _write_payload(old, payload)
+    with pytest.raises(CheckpointError, match="layout 3"):
+        load_checkpoint(old)
+
+
+def test_the_shipped_checkpoint_dict_migrates_to_the_same_model() -> None:
+    if ckpt.DEFAULT_CHECKPOINT is None:
+        pytest.skip("no shipped checkpoint")
+    payload = _stored_payload(ckpt.DEFAULT_CHECKPOINT)
+    stored = payload["config"]
+    assert "config_layout" not in payload and stored["decoder"]["num_proposal_queries"] == 32  # layout 1
+    migrated = ckpt.migrate_config_dict(stored)
+    assert stored["decoder"]["num_proposal_queries"] == 32  # the stored dict is not changed
+    config = model_config_from_dict(migrated)
+    assert config == load_checkpoint(ckpt.DEFAULT_CHECKPOINT).config
+    assert config.decoder.num_proposal_queries is None and config.num_proposal_queries == 32
+    # the same config as one that keeps the stored number: config_diff compares it resolved
+    kept = model_config_from_dict({**migrated, "decoder": {**migrated["decoder"], "num_proposal_queries": 32}})
+    assert ckpt.config_diff(config, kept) == [] and config.sample_config() == kept.sample_config()
+    assert config.grid.spec == config.sample_config().grid and config.demo_future_steps == 30
+    # ... and the same predictions
+    from fim_env.envs.sources import load_default_scene
+    from fim_predictor.data.dataset import collate_samples
+    from fim_predictor.inference import scene_sample
+
+    scene = load_default_scene()
+    batch = collate_samples([scene_sample(scene, int(t), config.sample_config())[0] for t in scene.target_indices[:2]])
+    outs = []
+    for cfg in (config, kept):
+        model = FiMModel(cfg).eval()
+        model.load_state_dict(payload["model_state"])
+        outs.append(model(batch, generator=torch.Generator().manual_seed(0)))
+    assert torch.equal(outs[0].trajectories, outs[1].trajectories)
+    assert torch.equal(outs[0].probabilities, outs[1].probabilities)
+    shipped = load_model(ckpt.DEFAULT_CHECKPOINT)(batch, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(shipped.trajectories, outs[0].trajectories)

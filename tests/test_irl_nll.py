@@ -111,7 +111,7 @@ def test_qirl_head_irl_nll_equals_maxent_irl_loss():
     config = tiny_config()
     batch = tiny_batch(config)
     torch.manual_seed(0)
-    head = QIRLHead(config.qirl, config.grid, 16)
+    head = QIRLHead(16, grid=config.grid.spec, plan_horizon=config.grid.plan_horizon, reward_layers=2)
     tokens = torch.randn(len(batch), config.grid.num_cells, 16, requires_grad=True)
     out = head(tokens, num_rollouts=3, generator=None, demo_path=batch.demo_path, demo_length=batch.demo_length)
     ref = maxent_irl_loss(

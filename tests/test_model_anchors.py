@@ -15,7 +15,7 @@ from test_model_support import (  # noqa: F401 (one_torch_thread: autouse fixtur
 )
 
 from fim_predictor.baselines import constant_velocity
-from fim_predictor.checkpoint import config_from_dict, config_to_dict, migrate_config_dict
+from fim_predictor.checkpoint import migrate_config_dict, model_config_from_dict, model_config_to_dict
 from fim_predictor.model.anchors import along_path, cv_anchor, grt_anchor, smooth_path, step_speed
 from fim_predictor.model.config import LossConfig, QIRLConfig
 from fim_predictor.model.fim import FiMModel
@@ -230,7 +230,7 @@ def test_refined_winner_own_differs_from_the_proposals_winner() -> None:
 
 
 def test_checkpoints_from_before_the_options_keep_their_model() -> None:
-    legacy = config_to_dict(tiny_config())
+    legacy = model_config_to_dict(tiny_config())
     for section, keys in {
         "encoder": ["input_scale", "kinematics"],
         "qirl": ["demo_rollouts"],
@@ -241,15 +241,15 @@ def test_checkpoints_from_before_the_options_keep_their_model() -> None:
             legacy[section].pop(key)
     legacy["decoder"]["cv_anchor"] = True
     legacy["loss"]["cls_on"], legacy["loss"]["cls_ce_weight"] = "probabilities", 0.0
-    old = config_from_dict(migrate_config_dict(legacy))
+    old = model_config_from_dict(migrate_config_dict(legacy))
     assert old.decoder.anchor == "cv" and old.decoder.query_inputs is False and old.decoder.token_stride == 1
     assert old.decoder.grt_query is False and old.decoder.relative_scores is False
     assert old.encoder.input_scale == 1.0 and old.encoder.kinematics is False and old.qirl.demo_rollouts == 0
     assert old.loss.proposal_weight == 0.0 and old.loss.refined_winner == "proposal"
     legacy["decoder"]["cv_anchor"] = False
-    assert config_from_dict(migrate_config_dict(legacy)).decoder.anchor == "none"
+    assert model_config_from_dict(migrate_config_dict(legacy)).decoder.anchor == "none"
     # a YAML-like partial dict gets today's defaults
-    assert config_from_dict({"decoder": {"num_modes": 3}}).decoder.anchor == "cv"
+    assert model_config_from_dict({"decoder": {"num_modes": 3}}).decoder.anchor == "cv"
     # the old model builds and runs
     model = FiMModel(old)
     batch = tiny_batch(old, scenes=1, targets=1)

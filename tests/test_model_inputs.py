@@ -9,7 +9,7 @@ import torch
 from test_model_support import one_torch_thread, tiny_batch, tiny_config  # noqa: F401 (autouse fixture)
 
 from fim_predictor.data.presets import PRESETS
-from fim_predictor.model.config import DecoderConfig, EncoderConfig, FiMConfig, GridConfig, preset_config
+from fim_predictor.model.config import DecoderConfig, EncoderConfig, FiMConfig, GridConfig, QIRLConfig, preset_config
 from fim_predictor.model.fim import FiMModel
 
 
@@ -23,42 +23,42 @@ def model_and_batch():
 def test_grid_size_mismatch(model_and_batch) -> None:
     model, _ = model_and_batch
     other = tiny_config(grid=GridConfig(height=16, width=12, plan_horizon=8))
-    with pytest.raises(ValueError, match=r"grid is \(16, 12\).*\(12, 12\)"):
+    with pytest.raises(ValueError, match=r"grid.shape: expected \(12, 12\), got \(16, 12\)"):
         model(tiny_batch(other, scenes=1, targets=1))
 
 
 def test_plan_horizon_mismatch(model_and_batch) -> None:
     model, _ = model_and_batch
     other = tiny_config(grid=GridConfig(height=12, width=12, plan_horizon=10))
-    with pytest.raises(ValueError, match="plan_horizon=8"):
+    with pytest.raises(ValueError, match="plan_horizon: expected 8, got 10"):
         model(tiny_batch(other, scenes=1, targets=1))
 
 
 def test_agent_cell_mismatch(model_and_batch) -> None:
     model, _ = model_and_batch
     other = tiny_config(grid=GridConfig(height=12, width=12, plan_horizon=8, agent_cell=(6, 6)))
-    with pytest.raises(ValueError, match="agent cell mismatch"):
+    with pytest.raises(ValueError, match=r"grid.agent_cell: expected \(3, 6\), got \(6, 6\)"):
         model(tiny_batch(other, scenes=1, targets=1))
 
 
 def test_future_and_history_mismatch(model_and_batch) -> None:
     model, _ = model_and_batch
-    with pytest.raises(ValueError, match="future_steps=8"):
+    with pytest.raises(ValueError, match="future_steps: expected 8, got 10"):
         model(tiny_batch(tiny_config(future_steps=10), scenes=1, targets=1))
-    with pytest.raises(ValueError, match="history steps"):
+    with pytest.raises(ValueError, match="history_steps: expected 10, got 6"):
         model(tiny_batch(tiny_config(history_steps=6), scenes=1, targets=1))
 
 
 def test_grt_horizon_longer_than_the_data(model_and_batch) -> None:
     _, batch = model_and_batch
     model = FiMModel(tiny_config(grt_horizon="L"))
-    with pytest.raises(ValueError, match="grt_horizon='L'"):
+    with pytest.raises(ValueError, match="long_future_steps: expected >= 16, got 8 \\(grt_horizon='L'"):
         model(batch)
 
 
 def test_ogm_frames_mismatch(model_and_batch) -> None:
     model, _ = model_and_batch
-    with pytest.raises(ValueError, match="ogm_steps=3"):
+    with pytest.raises(ValueError, match="ogm_steps: expected 3, got 4"):
         model(tiny_batch(tiny_config(ogm_steps=4), scenes=1, targets=1))
 
 
@@ -112,7 +112,7 @@ def test_presets_match_the_data_presets(name: str) -> None:
         preset_config("waymo")
 
 
-def test_replace_recomputes_derived_fields() -> None:
+def test_replace_recomputes_derived_values() -> None:
     config = tiny_config()
     longer = config.replace(grt_horizon="M")
     assert longer.demo_future_steps == 12 and config.demo_future_steps == 8
@@ -122,6 +122,8 @@ def test_replace_recomputes_derived_fields() -> None:
 def test_shared_sub_configs_are_not_mutated() -> None:
     decoder = DecoderConfig(num_modes=3)
     a = FiMConfig(future_steps=8, decoder=decoder)
-    b = FiMConfig(future_steps=12, decoder=decoder)
-    assert a.decoder.future_steps == 8 and b.decoder.future_steps == 12
-    assert decoder.future_steps == 0 and decoder.num_proposal_queries is None
+    b = FiMConfig(future_steps=12, decoder=decoder, qirl=QIRLConfig(num_rollouts_train=8))
+    assert decoder == DecoderConfig(num_modes=3) and decoder.num_proposal_queries is None
+    assert a.num_proposal_queries == 64 and b.num_proposal_queries == 8  # derived: the training rollouts
+    assert FiMConfig(decoder=DecoderConfig(num_proposal_queries=5)).num_proposal_queries == 5
+    assert b.replace(qirl=QIRLConfig(num_rollouts_train=16)).num_proposal_queries == 16  # not a stale copy

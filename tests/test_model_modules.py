@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from test_model_support import needs_mamba, one_torch_thread, tiny_batch, tiny_config, tiny_decoder  # noqa: F401 (autouse fixture)
 
+from fim_env.grid import GridSpec
 from fim_predictor.model.agent_encoder import AgentEncoder
 from fim_predictor.model.clustering import farthest_point_seeds, kmeans
-from fim_predictor.model.config import GridConfig, OGMConfig
+from fim_predictor.model.config import GridConfig
 from fim_predictor.model.context_encoder import ContextEncoder, agent_poses, lane_poses
 from fim_predictor.model.cross_attention_reasoner import CrossAttentionReasoner
 from fim_predictor.model.grid_queries import GridQueries
@@ -20,6 +23,15 @@ from fim_predictor.model.qirl_head import QIRLHead, Reasoning
 from fim_predictor.model.refinement import TrajectoryQueries
 
 C = 32
+HEADS = {"num_heads": 4, "dropout": 0.0}  # the tiny config's attention settings
+
+
+def context_encoder() -> ContextEncoder:
+    return ContextEncoder(C, layers=1, rpe_hidden=16, distance_scale=50.0, **HEADS)
+
+
+def qirl_head(config) -> QIRLHead:
+    return QIRLHead(C, grid=config.grid.spec, plan_horizon=config.grid.plan_horizon, reward_layers=2)
 
 
 @pytest.fixture(scope="module")
@@ -27,12 +39,12 @@ def setup():
     torch.manual_seed(0)
     config = tiny_config()
     batch = tiny_batch(config)
-    enc = config.encoder
-    agents = AgentEncoder(enc, C)(batch.agent_features, batch.agent_mask, batch.agent_types)
-    lanes = MapEncoder(enc, C)(batch.lane_features, batch.lane_types, batch.lane_intersection)
+    agent_encoder = AgentEncoder(C, scales=2, blocks=1, num_types=10, input_scale=10.0, kinematics=True)
+    agents = agent_encoder(batch.agent_features, batch.agent_mask, batch.agent_types)
+    lanes = MapEncoder(C, layers=2, num_types=4)(batch.lane_features, batch.lane_types, batch.lane_intersection)
     nm = batch.lane_features.shape[1]
     lane_valid = torch.arange(nm)[None] < batch.lane_count[:, None]
-    context = ContextEncoder(enc, C)(
+    context = context_encoder()(
         agents,
         batch.agent_mask.any(-1),
         agent_poses(batch.agent_features, batch.agent_mask),
@@ -40,7 +52,7 @@ def setup():
         lane_valid,
         lane_poses(batch.lane_features),
     )
-    grid_tokens = GridQueries(config.grid, enc, C)(context)
+    grid_tokens = GridQueries(C, grid=config.grid.spec, layers=1, distance_bias=True, **HEADS)(context)
     return config, batch, agents, lanes, context, grid_tokens
 
 
@@ -60,16 +72,15 @@ def test_encoder_shapes(setup) -> None:
 
 @pytest.mark.parametrize("th", [1, 5, 50])
 def test_agent_encoder_any_history_length(th: int) -> None:
-    enc = tiny_config().encoder
     x = torch.randn(2, 3, th, 6)
     mask = torch.ones(2, 3, th, dtype=torch.bool)
-    out = AgentEncoder(enc, C)(x, mask, torch.zeros(2, 3, dtype=torch.long))
+    out = AgentEncoder(C, scales=2, blocks=1, num_types=10)(x, mask, torch.zeros(2, 3, dtype=torch.long))
     assert out.shape == (2, 3, C)
 
 
 def test_context_encoder_ignores_padding_tokens(setup) -> None:
     config, batch, agents, lanes, context, _ = setup
-    enc = ContextEncoder(config.encoder, C).eval()
+    enc = context_encoder().eval()
     na = agents.shape[1]
     valid_a = batch.agent_mask.any(-1)
     a_pose = agent_poses(batch.agent_features, batch.agent_mask)
@@ -85,7 +96,7 @@ def test_context_encoder_ignores_padding_tokens(setup) -> None:
 
 def test_qirl_head_gathers_grid_tokens_along_grts(setup) -> None:
     config, batch, *_, grid_tokens = setup
-    head = QIRLHead(config.qirl, config.grid, C)
+    head = qirl_head(config)
     gen = torch.Generator().manual_seed(0)
     r = head(grid_tokens, num_rollouts=5, generator=gen, demo_path=batch.demo_path, demo_length=batch.demo_length)
     b = grid_tokens.shape[0]
@@ -103,30 +114,24 @@ def test_qirl_head_gathers_grid_tokens_along_grts(setup) -> None:
 
 def test_cross_attention_reasoner_shape(setup) -> None:
     config, *_, grid_tokens = setup
-    r = CrossAttentionReasoner(7, config.encoder, C)(grid_tokens)
+    r = CrossAttentionReasoner(C, num_queries=7, **HEADS)(grid_tokens)
     assert r.tokens.shape == (grid_tokens.shape[0], 7, 1, C) and r.positions is None and r.reward is None
 
 
 @pytest.mark.parametrize("hw", [(12, 12), (25, 25), (48, 32)])
 def test_occupancy_head_shapes(hw) -> None:
-    head = OccupancyHead(_ogm(4), C)
+    head = OccupancyHead(C, steps=4, base_channels=8, levels=2)
     h, w = hw
     out = head(torch.randn(2, h * w, C), torch.randn(2, h, w), (h, w))
     assert out.shape == (2, 4, h, w)
     assert head(torch.randn(2, h * w, C), None, (h, w)).shape == (2, 4, h, w)
 
 
-def _ogm(steps: int) -> OGMConfig:
-    cfg = OGMConfig(base_channels=8, levels=2)
-    cfg.steps = steps
-    return cfg
-
-
 def test_proposal_decoder_cell_embedding_equals_token_path(setup) -> None:
     config, batch, _, _, context, grid_tokens = setup
     torch.manual_seed(1)
-    head = QIRLHead(config.qirl, config.grid, C)
-    dec = ProposalDecoder(config.decoder, config.encoder, C, reasoning_steps=9, num_queries=1, has_positions=True)
+    head = qirl_head(config)
+    dec = ProposalDecoder(C, future_steps=8, reasoning_steps=9, num_queries=1, has_positions=True, **HEADS)
     r = head(grid_tokens, num_rollouts=6, generator=torch.Generator().manual_seed(0))
     fast = dec(context, r)
     slow = dec(context, Reasoning(tokens=r.sequence_tokens(), positions=r.positions))
@@ -137,7 +142,7 @@ def test_proposal_decoder_cell_embedding_equals_token_path(setup) -> None:
 
 def test_proposal_decoder_without_reasoning(setup) -> None:
     config, _, _, _, context, _ = setup
-    dec = ProposalDecoder(config.decoder, config.encoder, C, reasoning_steps=0, num_queries=10)
+    dec = ProposalDecoder(C, future_steps=8, reasoning_steps=0, num_queries=10, **HEADS)
     out = dec(context, None)
     assert out.trajectories.shape == (context.tokens.shape[0], 10, 8, 2)
 
@@ -172,10 +177,8 @@ def test_kmeans_fewer_points_than_clusters_and_duplicates() -> None:
 
 @pytest.mark.parametrize("refine_layers", [0, 2])
 def test_trajectory_queries_shape(setup, refine_layers: int) -> None:
-    config, *_, context, _ = setup
-    dec = tiny_decoder(refine_layers=refine_layers)
-    dec.future_steps = 8
-    tq = TrajectoryQueries(dec, config.encoder, C)
+    *_, context, _ = setup
+    tq = TrajectoryQueries(C, future_steps=8, token_stride=1, layers=refine_layers, **HEADS)
     b = context.tokens.shape[0]
     assert tq(torch.randn(b, 3, 8, 2), torch.randn(b, 3, C), context).shape == (b, 3, 8, C)
 
@@ -185,10 +188,16 @@ def test_trajectory_queries_shape(setup, refine_layers: int) -> None:
 )
 @pytest.mark.parametrize("mode_sa", [True, False])
 def test_mode_decoder_shapes(head: str, mode_sa: bool) -> None:
-    config = tiny_config()
-    dec = tiny_decoder(head=head, mode_self_attention=mode_sa, mamba_layers=1)
-    dec.future_steps = 8
-    md = ModeDecoder(dec, config.encoder, C)
+    md = ModeDecoder(
+        C,
+        head=head,
+        mamba_layers=1,
+        mamba_state=4,
+        mode_self_attention=mode_sa,
+        token_stride=1,
+        relative_scores=True,
+        **HEADS,
+    )
     out = md(torch.randn(2, 3, 8, C), torch.tensor([[0.5, 0.25, 0.25]] * 2))
     assert out.offsets.shape == (2, 3, 8, 2) and out.logits.shape == (2, 3)
 
@@ -196,7 +205,31 @@ def test_mode_decoder_shapes(head: str, mode_sa: bool) -> None:
 def test_grid_config_derives_agent_cell() -> None:
     g = GridConfig(height=16, width=10)
     assert g.agent_cell == (4, 5) and g.num_cells == 160
-    assert g.spec.agent_cell == (4, 5)
+    assert g.spec.agent_cell == (4, 5) and type(g.spec) is GridSpec
+    assert GridConfig.from_spec(g.spec, plan_horizon=7, layers=2) == GridConfig(
+        height=16, width=10, plan_horizon=7, layers=2
+    )
+    with pytest.raises(ValueError, match="outside"):  # the geometry is validated by GridSpec
+        GridConfig(height=4, width=4, agent_cell=(5, 0))
+
+
+@pytest.mark.parametrize("reasoner", ["qirl", "cross_attention", "none"])
+def test_only_the_composed_model_reads_the_config(reasoner: str) -> None:
+    """Every part of FiMModel is built from plain numbers: none keeps a FiMConfig or one of its sub-configs."""
+    from fim_predictor.model import config as config_module
+    from fim_predictor.model.fim import FiMModel
+
+    kinds = tuple(
+        v
+        for v in vars(config_module).values()
+        if isinstance(v, type) and dataclasses.is_dataclass(v) and v is not GridSpec
+    )
+    model = FiMModel(tiny_config(reasoner=reasoner, decoder=tiny_decoder(member_weights=True)))
+    for name, module in model.named_modules():
+        if module is model:
+            continue
+        held = [key for key, value in vars(module).items() if isinstance(value, kinds)]
+        assert not held, f"{name} holds config objects in {held}"
 
 
 def test_relative_score_head_starts_at_the_cluster_shares_and_sees_mode_differences() -> None:

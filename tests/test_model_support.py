@@ -20,6 +20,7 @@ from fim_predictor.model.config import (
     OGMConfig,
     QIRLConfig,
 )
+from fim_predictor.model.contract import check_compatible
 
 HAS_MAMBA = importlib.util.find_spec("fim_predictor.model.mamba") is not None
 needs_mamba = pytest.mark.skipif(not HAS_MAMBA, reason="fim_predictor.model.mamba is not there yet")
@@ -98,7 +99,7 @@ def train_steps_stay_finite(model: torch.nn.Module, batch: Batch, steps: int) ->
 def test_tiny_batch_matches_tiny_config() -> None:
     config = tiny_config()
     batch = tiny_batch(config)
-    config.validate_batch(batch)
+    check_compatible(config, batch)
     assert batch.demo_path.shape == (4, 9, 2)
     assert batch.occupancy.shape == (4, 3, 12, 12)
     assert torch.equal(batch.demo_path[:, 0], torch.tensor([[3, 6]]).expand(4, 2))

@@ -8,7 +8,6 @@ from test_model_support import tiny_batch, tiny_config
 
 import fim_predictor.model.proposal_decoder as proposal_decoder
 from fim_predictor.model.attention import TransformerLayer
-from fim_predictor.model.config import EncoderConfig
 from fim_predictor.model.context_encoder import Context
 from fim_predictor.model.fim import FiMModel
 from fim_predictor.model.proposal_decoder import ProposalDecoder, _distinct
@@ -42,9 +41,9 @@ def _setup(
 ):
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    decoder = tiny_config(future_steps=6).decoder  # future_steps is derived from FiMConfig
-    encoder = EncoderConfig(num_heads=4, dropout=0.0)
-    module = ProposalDecoder(decoder, encoder, hidden, reasoning_steps=s, num_queries=n, has_positions=True)
+    module = ProposalDecoder(
+        hidden, future_steps=6, num_heads=4, dropout=0.0, reasoning_steps=s, num_queries=n, has_positions=True
+    )
     if not zero_steps:  # the learned step embedding starts at zero (ties in the max-pool); also test it trained
         with torch.no_grad():
             module.step_embedding.normal_(generator=gen)

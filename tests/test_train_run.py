@@ -169,7 +169,7 @@ def test_shards_for_another_model_are_rejected(tmp_path, cache) -> None:
         f"data.val={cache / 'val'}",
         "model.future_steps=9",
     )
-    with pytest.raises(ValueError, match=r"'train'.*future_steps \(data 8, model 9\)"):
+    with pytest.raises(ValueError, match=r"'train'.*does not match the model config: future_steps: expected 9, got 8"):
         train(cfg)
 
 

@@ -29,6 +29,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -73,13 +74,13 @@ class BuildSummary:
     seconds: float
 
 
-def config_to_dict(config: SampleConfig) -> dict:
-    """A JSON-able dict of a sample config."""
+def sample_config_to_dict(config: SampleConfig) -> dict[str, Any]:
+    """A JSON-able dict of a sample config (stored as ``sample_config`` in ``index.json``)."""
     return asdict(config)
 
 
-def config_from_dict(data: dict) -> SampleConfig:
-    """Inverse of :func:`config_to_dict`."""
+def sample_config_from_dict(data: dict[str, Any]) -> SampleConfig:
+    """Inverse of :func:`sample_config_to_dict` (a model config is read by ``checkpoint.model_config_from_dict``)."""
     values = dict(data)
     grid = values.pop("grid")
     if grid is not None:
@@ -137,7 +138,7 @@ def build_dataset(
     header = {
         "format_version": FORMAT_VERSION,
         "options": options.as_dict(),
-        "sample_config": config_to_dict(config),
+        "sample_config": sample_config_to_dict(config),
         "units_per_shard": units_per_shard,
         "units": len(units),
     }

@@ -14,7 +14,7 @@ from torch.utils.data import Dataset
 from fim_env.errors import FiMDataError
 from fim_env.sample import SampleConfig, TargetSample
 from fim_env.scenes.scene_io import check_npz_members
-from fim_predictor.data.builder import FORMAT_VERSION, config_from_dict
+from fim_predictor.data.builder import FORMAT_VERSION, sample_config_from_dict
 
 _STRING_FIELDS = ("scenario_id", "track_id", "source")
 
@@ -54,7 +54,7 @@ class ShardDataset(Dataset[TargetSample]):
             raise FiMDataError(index_path, "complete", "a finished build (rerun the build command to resume it)")
         self.index = index
         try:
-            self.config: SampleConfig = config_from_dict(index["sample_config"])
+            self.config: SampleConfig = sample_config_from_dict(index["sample_config"])
             entries = index["shards"]
             chosen = [entries[k] for k in (shards if shards is not None else range(len(entries)))]
             self.shard_names = [str(entry["name"]) for entry in chosen]

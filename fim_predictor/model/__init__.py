@@ -10,6 +10,7 @@ from .config import (
     QIRLConfig,
     preset_config,
 )
+from .contract import check_compatible
 from .fim import FiMModel, check_batch
 from .mamba import Mamba, MambaBlock, MambaConfig, MambaMixer, RMSNorm, load_mambapy_state_dict
 from .output import FiMOutput
@@ -26,6 +27,7 @@ __all__ = [
     "OGMConfig",
     "QIRLConfig",
     "check_batch",
+    "check_compatible",
     "preset_config",
     "SCAN_METHODS",
     "Mamba",

@@ -6,8 +6,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fim_predictor.model.config import EncoderConfig
-
 AGENT_INPUT_CHANNELS = 9  # x, y, cos h, sin h, vx, vy, dx, dy, observed
 KINEMATIC_CHANNELS = 8  # vx, vy, speed, cos h, sin h, dx, dy, |d| at the current step
 DISPLACEMENT_SCALE = 0.1  # a displacement per step reads in the units of a velocity at 10 Hz
@@ -60,30 +58,42 @@ class AgentEncoder(nn.Module):
     whole, so absolute speed barely survives it.
 
     Args:
-        config: Encoder settings.
         hidden: ``C``.
+        scales: ``S``, CNN scales (time strides 1, 2, 2, ...).
+        blocks: Residual blocks per scale.
+        num_types: Size of the agent-type embedding.
+        input_scale: Metres (and m/s) per unit of the position, displacement and velocity inputs (1: raw metres).
+        kinematics: Add the embedding of each agent's current state to its token (off by default).
     """
 
-    def __init__(self, config: EncoderConfig, hidden: int) -> None:
+    def __init__(
+        self,
+        hidden: int,
+        *,
+        scales: int,
+        blocks: int,
+        num_types: int,
+        input_scale: float = 1.0,
+        kinematics: bool = False,
+    ) -> None:
         super().__init__()
-        self.input_scale = config.input_scale
+        self.input_scale = input_scale
         self.kinematics = (
             nn.Sequential(nn.Linear(KINEMATIC_CHANNELS, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden))
-            if config.kinematics
+            if kinematics
             else None
         )
-        scales = config.agent_scales
         widths = [max(8, hidden // 2 ** (scales - 1 - s)) for s in range(scales)]
         self.groups = nn.ModuleList()
         in_ch = AGENT_INPUT_CHANNELS
         for s, width in enumerate(widths):
-            blocks = [ResBlock1d(in_ch, width, stride=1 if s == 0 else 2)]
-            blocks += [ResBlock1d(width, width) for _ in range(config.agent_blocks - 1)]
-            self.groups.append(nn.Sequential(*blocks))
+            group = [ResBlock1d(in_ch, width, stride=1 if s == 0 else 2)]
+            group += [ResBlock1d(width, width) for _ in range(blocks - 1)]
+            self.groups.append(nn.Sequential(*group))
             in_ch = width
         self.lateral = nn.ModuleList(nn.Sequential(nn.Conv1d(w, hidden, 1, bias=False), _norm(hidden)) for w in widths)
         self.output = ResBlock1d(hidden, hidden)
-        self.type_embedding = nn.Embedding(config.num_agent_types, hidden)
+        self.type_embedding = nn.Embedding(num_types, hidden)
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor, types: torch.Tensor) -> torch.Tensor:
         """Encode agents.

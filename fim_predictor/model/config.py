@@ -1,30 +1,30 @@
 """Configuration of the FiM network: one dataclass per component, nested in :class:`FiMConfig`.
 
 The FiM paper does not publish its grid, horizon, number of rollouts, loss weights, hidden size or U-Net shape;
-the defaults below are our documented choices (see each field). Derived fields (``init=False``) are filled in
-``__post_init__`` from the others and must not be set by hand.
+the defaults below are our documented choices (see each field). Every field is a setting; what follows from the
+settings (the GRT demo horizon, the number of grid cells, the proposal queries left unset) is a read-only property,
+so a sub-config is never written to by the config that holds it.
 
-Model / data interplay. The model never rasterises anything itself: the demonstration path, the occupancy
+Model / data contract. The model never rasterises anything itself: the demonstration path, the occupancy
 targets and the futures come with the :class:`~fim_predictor.data.dataset.Batch`, made by
-:func:`fim_env.sample.build_sample` from a :class:`~fim_env.sample.SampleConfig`. :meth:`FiMConfig.sample_config`
-returns the sample settings that match a model (grid, planning horizon, history/future lengths, occupancy frames
-and ``demo_future_steps`` for the GRT supervision horizon), and :meth:`FiMConfig.validate_batch` checks a batch
-against the model and raises :class:`ValueError` naming the first mismatch. GRT-S/M/L only change
-``demo_future_steps`` (``1x / 1.5x / 2x`` the prediction horizon, taken from the long future where the source has
-it; past the scene's end the long future is masked, so the demo is then as long as the data allows).
+:func:`fim_env.sample.build_sample` from a :class:`~fim_env.sample.SampleConfig`. The sample settings a model
+fixes are set once, here (``history_steps``, ``future_steps``, ``ogm_steps``, ``grid`` with its geometry, a
+:class:`~fim_env.grid.GridSpec`, and ``plan_horizon``; ``grt_horizon`` gives ``demo_future_steps``):
+:meth:`FiMConfig.sample_config` derives the :class:`~fim_env.sample.SampleConfig` that makes batches for a model,
+and :func:`fim_predictor.model.contract.check_compatible` checks a sample config or a batch against it (raising a
+:class:`ValueError` naming every mismatched field). GRT-S/M/L only change ``demo_future_steps`` (``1x / 1.5x / 2x``
+the prediction horizon, taken from the long future where the source has it; past the scene's end the long future
+is masked, so the demo is then as long as the data allows).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 from fim_env.grid import GridSpec
 from fim_env.sample import SampleConfig
-
-if TYPE_CHECKING:
-    from fim_predictor.data.dataset import Batch
 
 GRT_FACTORS: dict[str, float] = {"S": 1.0, "M": 1.5, "L": 2.0}
 Reasoner = Literal["none", "cross_attention", "qirl"]
@@ -77,44 +77,55 @@ class EncoderConfig:
             raise ValueError(f"input_scale must be > 0, got {self.input_scale}")
 
 
-@dataclass
-class GridConfig:
-    """The planning grid; must equal the data's :class:`fim_env.grid.GridSpec` and ``plan_horizon``.
+@dataclass(frozen=True)
+class GridConfig(GridSpec):
+    """The planning grid: the data's :class:`fim_env.grid.GridSpec` (inherited), ``plan_horizon`` and the grid queries.
+
+    The geometry (``height``, ``width``, ``resolution``, ``agent_cell`` and its validation) is the data's
+    :class:`~fim_env.grid.GridSpec`; :attr:`spec` is that plain spec, the one :meth:`FiMConfig.sample_config`
+    hands to the samples. Frozen like the spec: change it with :func:`dataclasses.replace`.
 
     Attributes:
         height: ``H``, cells along +x (forward).
         width: ``W``, cells along +y (left).
         resolution: ``d``, metres per cell.
-        agent_cell: ``(i0, j0)``; ``None`` = ``(H // 4, W // 2)`` like ``GridSpec``.
+        agent_cell: ``(i0, j0)``; ``None`` = ``(H // 4, W // 2)`` (resolved by ``GridSpec``).
         plan_horizon: ``H_plan``, moves of the demonstration path and of every GRT.
         layers: Cross-attention layers of the grid queries over the context tokens.
         distance_bias: Add a learned, per-head ``-w_h * distance(cell centre, token)`` attention bias so a cell
             attends mostly to what is near it (cheap locality prior).
-        num_cells: Derived, ``H * W``.
     """
 
-    height: int = 32
-    width: int = 32
-    resolution: float = 2.0
-    agent_cell: tuple[int, int] | None = None
     plan_horizon: int = 30
     layers: int = 1
     distance_bias: bool = True
-    num_cells: int = field(init=False)
 
     def __post_init__(self) -> None:
-        spec = GridSpec(height=self.height, width=self.width, resolution=self.resolution, agent_cell=self.agent_cell)
-        self.agent_cell = spec.agent_cell
+        super().__post_init__()
         if self.plan_horizon < 1:
             raise ValueError(f"plan_horizon must be >= 1, got {self.plan_horizon}")
         if self.layers < 1:
             raise ValueError("grid layers must be >= 1")
-        self.num_cells = self.height * self.width
+
+    @classmethod
+    def from_spec(cls, spec: GridSpec, **settings: object) -> GridConfig:
+        """The grid config of a data grid ``spec`` with the other fields from ``settings`` (or their defaults)."""
+        return cls(**_geometry(spec), **settings)  # type: ignore[arg-type]
 
     @property
     def spec(self) -> GridSpec:
-        """The matching :class:`fim_env.grid.GridSpec`."""
-        return GridSpec(height=self.height, width=self.width, resolution=self.resolution, agent_cell=self.agent_cell)
+        """The plain :class:`fim_env.grid.GridSpec` of the geometry (what samples are built with)."""
+        return GridSpec(**_geometry(self))
+
+    @property
+    def num_cells(self) -> int:
+        """``H * W``."""
+        return self.height * self.width
+
+
+def _geometry(spec: GridSpec) -> dict[str, object]:
+    """The :class:`~fim_env.grid.GridSpec` fields of ``spec`` (a spec or a :class:`GridConfig`)."""
+    return {f.name: getattr(spec, f.name) for f in dataclasses.fields(GridSpec)}
 
 
 @dataclass
@@ -135,7 +146,6 @@ class QIRLConfig:
             in eval mode. 0 (default) = every GRT sampled: with one forced GRT the all-proposal winner was nearly
             always the forced one, so the proposals of sampled GRTs, the only ones at evaluation, learned little
             (quickstart: brier-minFDE_6 5.59 against 5.30 without it after 3 epochs, ``benchmarks/RESULTS.md``).
-        horizon: Derived, ``= grid.plan_horizon``.
     """
 
     num_rollouts_train: int = 64
@@ -144,7 +154,6 @@ class QIRLConfig:
     eval_seed: int = 0
     normalize_irl: bool = True
     demo_rollouts: int = 0
-    horizon: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
         if self.num_rollouts_train < 1 or self.num_rollouts_eval < 1:
@@ -165,13 +174,11 @@ class OGMConfig:
         base_channels: Channels of the U-Net's first level (doubling per level).
         levels: Down-sampling levels (stride 2 each).
         detach_reward: Feed the reward map detached (the OGM loss then does not shape the reward).
-        steps: Derived, ``T_ogm`` = ``FiMConfig.ogm_steps``.
     """
 
     base_channels: int = 32
     levels: int = 2
     detach_reward: bool = False
-    steps: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
         if self.base_channels < 1 or self.levels < 1:
@@ -187,7 +194,7 @@ class DecoderConfig:
             top 5 and 10).
         num_proposal_queries: ``L`` learnable proposal queries used when the reasoner is not ``qirl`` (with
             ``qirl`` there is one proposal per GRT and ``L`` is the number of rollouts). ``None`` = the number of
-            training rollouts.
+            training rollouts (:attr:`FiMConfig.num_proposal_queries` resolves it).
         head: Mode decoder: ``"bimamba"`` (two CLS tokens, forward + backward scans), ``"mamba"`` (one CLS at
             the end, forward scan) or ``"mlp"``.
         mamba_layers: Mamba depth (the paper: 4 best, 2 and 8 worse).
@@ -198,6 +205,9 @@ class DecoderConfig:
             checkpoints made before it.
         refinement: Refine the K proposals (trajectory queries + mode decoder + offsets); off: ``Y = proposals``.
         refine_layers: DETR-like cross-attention layers of the trajectory queries over the context.
+        member_weights: The refinement starts each mode from a learned weighting of its cluster's proposals
+            (:class:`~fim_predictor.model.member_weights.MemberWeights`; equal weights = the K-means mean) instead
+            of the plain mean, and adds its offsets to that.
         proposal_context_attention: Proposal queries also cross-attend to the context tokens (always on for
             ``reasoner="none"``, where it is their only input).
         kmeans_iterations: Lloyd iterations of the clustering (fixed, deterministic).
@@ -226,7 +236,6 @@ class DecoderConfig:
         output_scale: Metres per unit of the proposal regression head's output (1.0 = raw metres, the heads
             initialised near 0); e.g. 10.0 predicts in units of 10 m, which reaches the tens of metres of a
             3 s highway future in fewer steps.
-        future_steps: Derived, ``Tf`` = ``FiMConfig.future_steps``.
     """
 
     num_modes: int = 6
@@ -238,6 +247,7 @@ class DecoderConfig:
     relative_scores: bool = True
     refinement: bool = True
     refine_layers: int = 1
+    member_weights: bool = False
     proposal_context_attention: bool = True
     kmeans_iterations: int = 10
     anchor: Anchor = "cv"
@@ -245,7 +255,6 @@ class DecoderConfig:
     grt_query: bool = False
     token_stride: int = 1
     output_scale: float = 1.0
-    future_steps: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
         if self.num_modes < 1:
@@ -341,9 +350,8 @@ class FiMConfig:
         grt_horizon: GRT supervision horizon ``"S"`` / ``"M"`` / ``"L"`` (demo from 1x / 1.5x / 2x ``Tf``).
         data_preset: Name of the :mod:`fim_predictor.data.presets` entry whose non-model settings (agents, lanes,
             radii, occupancy stride) :meth:`sample_config` starts from.
-        encoder, grid, qirl, ogm, decoder, loss: Component configs.
-        demo_future_steps: Derived, future steps the demo path is rasterised from.
-        long_future_steps: Derived, future steps the data must keep (``>= demo_future_steps``).
+        encoder, grid, qirl, ogm, decoder, loss: Component configs (``grid`` also holds the data's grid geometry
+            and ``plan_horizon``). They are read, never written: several configs may share one.
     """
 
     hidden_size: int = 128
@@ -360,8 +368,6 @@ class FiMConfig:
     ogm: OGMConfig = field(default_factory=OGMConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    demo_future_steps: int = field(init=False, default=0)
-    long_future_steps: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
         if self.hidden_size < 1 or self.hidden_size % self.encoder.num_heads:
@@ -374,17 +380,6 @@ class FiMConfig:
             raise ValueError(f"reasoner must be 'none', 'cross_attention' or 'qirl', got {self.reasoner!r}")
         if self.grt_horizon not in GRT_FACTORS:
             raise ValueError(f"grt_horizon must be one of {sorted(GRT_FACTORS)}, got {self.grt_horizon!r}")
-        # copies: the derived fields below must not leak into sub-configs shared with other FiMConfigs
-        self.qirl = dataclasses.replace(self.qirl)
-        self.ogm = dataclasses.replace(self.ogm)
-        self.decoder = dataclasses.replace(self.decoder)
-        self.demo_future_steps = round(GRT_FACTORS[self.grt_horizon] * self.future_steps)
-        self.long_future_steps = self.demo_future_steps
-        self.qirl.horizon = self.grid.plan_horizon
-        self.ogm.steps = self.ogm_steps
-        self.decoder.future_steps = self.future_steps
-        if self.decoder.num_proposal_queries is None:
-            self.decoder.num_proposal_queries = self.qirl.num_rollouts_train
         if self.future_steps % self.decoder.token_stride:
             raise ValueError(
                 f"future_steps ({self.future_steps}) must be a multiple of decoder.token_stride "
@@ -395,6 +390,21 @@ class FiMConfig:
                 f"decoder.anchor={self.decoder.anchor!r} needs reasoner='qirl' (the GRTs), "
                 f"got reasoner={self.reasoner!r}"
             )
+
+    @property
+    def demo_future_steps(self) -> int:
+        """Future steps the demo path is rasterised from: ``grt_horizon``'s factor (1, 1.5, 2) times ``Tf``."""
+        return round(GRT_FACTORS[self.grt_horizon] * self.future_steps)
+
+    @property
+    def long_future_steps(self) -> int:
+        """Future steps the data must keep (``= demo_future_steps >= future_steps``)."""
+        return self.demo_future_steps
+
+    @property
+    def num_proposal_queries(self) -> int:
+        """``decoder.num_proposal_queries``, or the training rollouts where it is unset (None)."""
+        return self.decoder.num_proposal_queries or self.qirl.num_rollouts_train
 
     @property
     def proposal_anchor(self) -> str:
@@ -410,11 +420,10 @@ class FiMConfig:
         """``L``, the proposals per scene (rollouts for ``qirl``, learnable queries otherwise)."""
         if self.reasoner == "qirl":
             return self.qirl.num_rollouts_train if training else self.qirl.num_rollouts_eval
-        assert self.decoder.num_proposal_queries is not None
-        return self.decoder.num_proposal_queries
+        return self.num_proposal_queries
 
     def replace(self, **changes: object) -> FiMConfig:
-        """A copy with top-level fields changed (derived fields recomputed; sub-configs are copied)."""
+        """A copy with top-level fields changed (sub-configs are copied)."""
         kwargs = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
         for name in ("encoder", "grid", "qirl", "ogm", "decoder", "loss"):
             kwargs[name] = _copy_sub(kwargs[name])
@@ -422,11 +431,15 @@ class FiMConfig:
         return FiMConfig(**kwargs)  # type: ignore[arg-type]
 
     def sample_config(self, base: SampleConfig | None = None) -> SampleConfig:
-        """The :class:`SampleConfig` that makes batches for this model.
+        """The :class:`SampleConfig` that makes batches for this model (the one place its sample fields are set).
 
         Args:
             base: Settings for what the model does not fix (agents, lanes, radii, occupancy stride); default the
                 ``data_preset``.
+
+        Returns:
+            ``base`` with the model's history and future lengths, ``long_future_steps`` and ``demo_future_steps``
+            of its GRT horizon, grid geometry, ``plan_horizon`` and ``ogm_steps``.
         """
         if base is None:
             from fim_predictor.data.presets import preset
@@ -436,64 +449,12 @@ class FiMConfig:
             base,
             history_steps=self.history_steps,
             future_steps=self.future_steps,
-            long_future_steps=max(self.long_future_steps, self.future_steps),
+            long_future_steps=self.long_future_steps,
             demo_future_steps=self.demo_future_steps,
             grid=self.grid.spec,
             plan_horizon=self.grid.plan_horizon,
             ogm_steps=self.ogm_steps,
         )
-
-    def validate_batch(self, batch: Batch) -> None:
-        """Check that a :class:`~fim_predictor.data.dataset.Batch` was made for this model.
-
-        Raises:
-            ValueError: Naming the first mismatch (history/future length, grid size, occupancy frames, a long
-                future shorter than the GRT horizon's demo, planning horizon, agent cell). Whether the demo was
-                rasterised from exactly ``demo_future_steps`` cannot be read from a batch; data made with
-                :meth:`sample_config` is.
-        """
-        h, w = self.grid.height, self.grid.width
-        th = batch.agent_features.shape[2]
-        if th != self.history_steps:
-            raise ValueError(
-                f"batch has {th} history steps (agent_features) but the model expects {self.history_steps}"
-            )
-        tf = batch.future.shape[1]
-        if tf != self.future_steps:
-            raise ValueError(
-                f"batch has {tf} future steps (future) but the model expects future_steps={self.future_steps}"
-            )
-        if self.uses_grid or self.reasoner == "qirl":
-            occ = tuple(batch.occupancy.shape[2:])
-            if occ != (h, w):
-                raise ValueError(
-                    f"batch grid is {occ} (occupancy) but the model grid is ({h}, {w}) (grid.height, width)"
-                )
-        if self.use_ogm and batch.occupancy.shape[1] != self.ogm_steps:
-            raise ValueError(
-                f"batch has {batch.occupancy.shape[1]} occupancy frames but the model expects "
-                f"ogm_steps={self.ogm_steps}"
-            )
-        if self.reasoner == "qirl":
-            tl = batch.long_future.shape[1]
-            if tl < self.demo_future_steps:
-                raise ValueError(
-                    f"batch keeps {tl} long-future steps but grt_horizon={self.grt_horizon!r} rasterises the demo "
-                    f"from {self.demo_future_steps}; build the data with FiMConfig.sample_config()"
-                )
-            n = batch.demo_path.shape[1]
-            if n != self.grid.plan_horizon + 1:
-                raise ValueError(
-                    f"batch demo_path has {n} cells but the model's plan_horizon={self.grid.plan_horizon} needs "
-                    f"{self.grid.plan_horizon + 1}"
-                )
-            start = batch.demo_path[:, 0]
-            cell = start.new_tensor(self.grid.agent_cell)
-            if not bool((start == cell).all()):
-                raise ValueError(
-                    f"batch demo paths start at {start[0].tolist()} but the model's grid.agent_cell is "
-                    f"{list(self.grid.agent_cell)} (agent cell mismatch)"
-                )
 
 
 def _copy_sub(config: object) -> object:
@@ -515,15 +476,7 @@ def preset_config(name: str, **changes: object) -> FiMConfig:
 
     data = preset(name)
     assert data.grid is not None
-    grid = changes.pop("grid", None)
-    if grid is None:
-        grid = GridConfig(
-            height=data.grid.height,
-            width=data.grid.width,
-            resolution=data.grid.resolution,
-            agent_cell=data.grid.agent_cell,
-            plan_horizon=data.plan_horizon,
-        )
+    grid = changes.pop("grid", None) or GridConfig.from_spec(data.grid, plan_horizon=data.plan_horizon)
     modes = {"nuscenes": 10}.get(name, 6)  # nuScenes reports K = 5 and 10: predict 10, rank the top 5
     decoder = changes.pop("decoder", None) or DecoderConfig(num_modes=modes)
     return FiMConfig(

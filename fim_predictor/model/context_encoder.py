@@ -8,7 +8,6 @@ import torch
 from torch import nn
 
 from fim_predictor.model.attention import TransformerLayer, mlp
-from fim_predictor.model.config import EncoderConfig
 
 
 @dataclass
@@ -78,20 +77,23 @@ class ContextEncoder(nn.Module):
     layer, ``[B, layers, heads, N, N]``; padding keys are masked.
 
     Args:
-        config: Encoder settings.
         hidden: ``C``.
+        layers: Self-attention layers (0: the tokens are only fused with their kind and normalised).
+        num_heads: Attention heads.
+        dropout: Dropout of the attention and feed-forward blocks.
+        rpe_hidden: Hidden width of the relative-pose MLP.
+        distance_scale: Metres that normalise the relative (and absolute) positions.
     """
 
-    def __init__(self, config: EncoderConfig, hidden: int) -> None:
+    def __init__(
+        self, hidden: int, *, layers: int, num_heads: int, dropout: float, rpe_hidden: int, distance_scale: float
+    ) -> None:
         super().__init__()
-        self.scale = config.rpe_distance_scale
-        self.num_heads = config.num_heads
-        self.num_layers = config.context_layers
-        self.layers = nn.ModuleList(
-            TransformerLayer(hidden, config.num_heads, config.dropout, cross=False)
-            for _ in range(config.context_layers)
-        )
-        self.rpe = mlp(5, config.rpe_hidden, max(1, config.context_layers) * config.num_heads) if self.layers else None
+        self.scale = distance_scale
+        self.num_heads = num_heads
+        self.num_layers = layers
+        self.layers = nn.ModuleList(TransformerLayer(hidden, num_heads, dropout, cross=False) for _ in range(layers))
+        self.rpe = mlp(5, rpe_hidden, max(1, layers) * num_heads) if self.layers else None
         self.kind_embedding = nn.Embedding(2, hidden)  # 0 agent, 1 lane
         self.pose_mlp = mlp(4, hidden, hidden)
         self.norm = nn.LayerNorm(hidden)

@@ -6,7 +6,6 @@ import torch
 from torch import nn
 
 from fim_predictor.model.attention import TransformerLayer
-from fim_predictor.model.config import EncoderConfig
 from fim_predictor.model.qirl_head import Reasoning
 
 
@@ -18,15 +17,16 @@ class CrossAttentionReasoner(nn.Module):
     proposal: ``[B, L, 1, C]``, no positions. This replaces the QIRL head in the paper's C.A. ablation.
 
     Args:
-        num_queries: ``L``.
-        encoder: Encoder settings (heads, dropout).
         hidden: ``C``.
+        num_queries: ``L``.
+        num_heads: Attention heads.
+        dropout: Dropout of the attention and feed-forward blocks.
     """
 
-    def __init__(self, num_queries: int, encoder: EncoderConfig, hidden: int) -> None:
+    def __init__(self, hidden: int, *, num_queries: int, num_heads: int, dropout: float) -> None:
         super().__init__()
         self.queries = nn.Parameter(torch.randn(num_queries, hidden) * 0.02)  # [L, C]
-        self.layer = TransformerLayer(hidden, encoder.num_heads, encoder.dropout)
+        self.layer = TransformerLayer(hidden, num_heads, dropout)
 
     def forward(self, grid_tokens: torch.Tensor) -> Reasoning:
         """``[B, H*W, C]`` grid tokens -> :class:`Reasoning` with tokens ``[B, L, 1, C]``."""

@@ -20,9 +20,11 @@ from fim_predictor.model.anchors import cv_anchor, grt_anchor, step_speed
 from fim_predictor.model.clustering import kmeans
 from fim_predictor.model.config import FiMConfig
 from fim_predictor.model.context_encoder import Context, ContextEncoder, agent_poses, lane_poses
+from fim_predictor.model.contract import check_compatible
 from fim_predictor.model.cross_attention_reasoner import CrossAttentionReasoner
 from fim_predictor.model.grid_queries import GridQueries
 from fim_predictor.model.map_encoder import MapEncoder
+from fim_predictor.model.member_weights import MemberWeights
 from fim_predictor.model.mode_decoder import ModeDecoder, ScoreHead
 from fim_predictor.model.occupancy_head import OccupancyHead
 from fim_predictor.model.output import FiMOutput
@@ -39,7 +41,8 @@ def check_batch(batch: Batch, config: FiMConfig) -> None:
 
     Raises:
         ValueError: If any float tensor of the batch holds NaN/inf (naming the field), a tensor has too few
-            dimensions, or the batch does not match the config (see :meth:`FiMConfig.validate_batch`).
+            dimensions, or the batch does not match the config
+            (:func:`~fim_predictor.model.contract.check_compatible`).
     """
     for f in fields(batch):  # type: ignore[arg-type]
         value = getattr(batch, f.name)
@@ -52,7 +55,7 @@ def check_batch(batch: Batch, config: FiMConfig) -> None:
         raise ValueError(f"batch.lane_features must be [B, Nm, Ns, 4], got {tuple(batch.lane_features.shape)}")
     if not bool(batch.agent_mask[:, 0, -1].all()):
         raise ValueError("batch.agent_mask: agent 0 (the target) must be observed at the current (last) step")
-    config.validate_batch(batch)
+    check_compatible(config, batch)
 
 
 class FiMModel(nn.Module):
@@ -77,33 +80,87 @@ class FiMModel(nn.Module):
         super().__init__()
         self.config = config
         c = config.hidden_size
-        enc, dec = config.encoder, config.decoder
-        self.agent_encoder = AgentEncoder(enc, c)
-        self.map_encoder = MapEncoder(enc, c)
-        self.context_encoder = ContextEncoder(enc, c)
-        self.grid_queries = GridQueries(config.grid, enc, c) if config.uses_grid else None
-        self.qirl = QIRLHead(config.qirl, config.grid, c) if config.reasoner == "qirl" else None
+        enc, grid, dec = config.encoder, config.grid, config.decoder
+        qirl = config.reasoner == "qirl"
+        attention = {"num_heads": enc.num_heads, "dropout": enc.dropout}  # every attention block of the model
+        self.agent_encoder = AgentEncoder(
+            c,
+            scales=enc.agent_scales,
+            blocks=enc.agent_blocks,
+            num_types=enc.num_agent_types,
+            input_scale=enc.input_scale,
+            kinematics=enc.kinematics,
+        )
+        self.map_encoder = MapEncoder(c, layers=enc.map_layers, num_types=enc.num_lane_types)
+        self.context_encoder = ContextEncoder(
+            c,
+            layers=enc.context_layers,
+            rpe_hidden=enc.rpe_hidden,
+            distance_scale=enc.rpe_distance_scale,
+            **attention,
+        )
+        self.grid_queries = None
+        if config.uses_grid:
+            self.grid_queries = GridQueries(
+                c, grid=grid.spec, layers=grid.layers, distance_bias=grid.distance_bias, **attention
+            )
+        self.qirl = None
+        if qirl:
+            self.qirl = QIRLHead(
+                c,
+                grid=grid.spec,
+                plan_horizon=grid.plan_horizon,
+                reward_layers=config.qirl.reward_layers,
+                demo_rollouts=config.qirl.demo_rollouts,
+            )
         self.cross_attention = None
         if config.reasoner == "cross_attention":
-            assert dec.num_proposal_queries is not None
-            self.cross_attention = CrossAttentionReasoner(dec.num_proposal_queries, enc, c)
-        steps = {"qirl": config.grid.plan_horizon + 1, "cross_attention": 1, "none": 0}[config.reasoner]
+            self.cross_attention = CrossAttentionReasoner(c, num_queries=config.num_proposal_queries, **attention)
+        steps = {"qirl": grid.plan_horizon + 1, "cross_attention": 1, "none": 0}[config.reasoner]
         self.proposal_decoder = ProposalDecoder(
-            dec,
-            enc,
             c,
+            future_steps=config.future_steps,
+            output_scale=dec.output_scale,
+            context_attention=dec.proposal_context_attention,
             reasoning_steps=steps,
-            num_queries=dec.num_proposal_queries or 1,
-            has_positions=config.reasoner == "qirl",
+            num_queries=config.num_proposal_queries,
+            has_positions=qirl,
             query_inputs=dec.query_inputs,
             has_anchor=config.proposal_anchor != "none",
-            has_path=dec.grt_query and config.reasoner == "qirl",
+            has_path=dec.grt_query and qirl,
+            **attention,
         )
         # decoder.anchor="blend": the logit of the share of the GRT path in each anchor (0: halfway)
         self.anchor_mix = nn.Parameter(torch.zeros(())) if config.proposal_anchor == "blend" else None
-        self.occupancy_head = OccupancyHead(config.ogm, c) if config.use_ogm else None
-        self.trajectory_queries = TrajectoryQueries(dec, enc, c) if dec.refinement else None
-        self.mode_decoder = ModeDecoder(dec, enc, c) if dec.refinement else None
+        self.occupancy_head = None
+        if config.use_ogm:
+            self.occupancy_head = OccupancyHead(
+                c,
+                steps=config.ogm_steps,
+                base_channels=config.ogm.base_channels,
+                levels=config.ogm.levels,
+                detach_reward=config.ogm.detach_reward,
+            )
+        self.trajectory_queries = self.mode_decoder = None
+        if dec.refinement:
+            self.trajectory_queries = TrajectoryQueries(
+                c,
+                future_steps=config.future_steps,
+                token_stride=dec.token_stride,
+                layers=dec.refine_layers,
+                **attention,
+            )
+            self.mode_decoder = ModeDecoder(
+                c,
+                head=dec.head,
+                mamba_layers=dec.mamba_layers,
+                mamba_state=dec.mamba_state,
+                mode_self_attention=dec.mode_self_attention,
+                token_stride=dec.token_stride,
+                relative_scores=dec.relative_scores,
+                **attention,
+            )
+        self.member_weights = MemberWeights(c) if dec.refinement and dec.member_weights else None
         self.proposal_score_head = None if dec.refinement else ScoreHead(c, relative=dec.relative_scores)
 
     # ------------------------------------------------------------------------------------------------ parts
@@ -210,10 +267,13 @@ class FiMModel(nn.Module):
             fraction = clusters.sizes.to(centres.dtype) / n  # [B, K]
         if self.mode_decoder is not None:
             with record_function("fim/refinement"):
-                queries = self.trajectory_queries(centres, features, context)  # [B, K, Tf, C]
+                base = centres.detach()  # [B, K, Tf, 2]
+                if self.member_weights is not None:
+                    base = self.member_weights(all_props, proposals.features, clusters.weights)  # [B, K, Tf, 2]
+                queries = self.trajectory_queries(base, features, context)  # [B, K, Tf, C]
             with record_function("fim/mode_decoder"):  # scope fim/mamba inside
                 modes = self.mode_decoder(queries, fraction)  # offsets [B, K, Tf, 2], logits [B, K]
-                trajectories = centres.detach() + modes.offsets  # [B, K, Tf, 2]
+                trajectories = base + modes.offsets  # [B, K, Tf, 2]
                 logits = modes.logits  # [B, K]
         else:
             with record_function("fim/mode_decoder"):

@@ -10,8 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fim_env.grid import GridSpec
 from fim_predictor.model.attention import TransformerLayer
-from fim_predictor.model.config import EncoderConfig, GridConfig
 from fim_predictor.model.context_encoder import Context
 
 
@@ -22,26 +22,28 @@ class GridQueries(nn.Module):
     agent's cell, refined by cross-attention to the context.
 
     Each layer is a pre-norm cross-attention + feed-forward; keys carry the context's pose embedding. With
-    ``grid.distance_bias`` a learned per-head bias ``-softplus(w_h) * |cell centre - token| / 10 m`` favours
+    ``distance_bias`` a learned per-head bias ``-softplus(w_h) * |cell centre - token| / 10 m`` favours
     nearby tokens.
 
     Args:
-        grid: Grid settings.
-        encoder: Encoder settings (heads, dropout).
         hidden: ``C``.
+        grid: The grid geometry (``H x W`` cells of ``d`` metres, the agent cell).
+        layers: Cross-attention layers.
+        num_heads: Attention heads.
+        dropout: Dropout of the attention and feed-forward blocks.
+        distance_bias: Add the learned distance bias.
     """
 
-    def __init__(self, grid: GridConfig, encoder: EncoderConfig, hidden: int) -> None:
+    def __init__(
+        self, hidden: int, *, grid: GridSpec, layers: int, num_heads: int, dropout: float, distance_bias: bool
+    ) -> None:
         super().__init__()
-        self.grid = grid
-        self.num_heads = encoder.num_heads
-        self.queries = nn.Parameter(torch.randn(grid.num_cells, hidden) * 0.02)  # [H*W, C]
+        self.num_heads = num_heads
+        self.queries = nn.Parameter(torch.randn(grid.height * grid.width, hidden) * 0.02)  # [H*W, C]
         self.row_embedding = nn.Embedding(grid.height, hidden)  # offset i - i0 (+ i0)
         self.col_embedding = nn.Embedding(grid.width, hidden)  # offset j - j0 (+ j0)
-        self.layers = nn.ModuleList(
-            TransformerLayer(hidden, encoder.num_heads, encoder.dropout) for _ in range(grid.layers)
-        )
-        self.distance_weight = nn.Parameter(torch.zeros(grid.layers, encoder.num_heads)) if grid.distance_bias else None
+        self.layers = nn.ModuleList(TransformerLayer(hidden, num_heads, dropout) for _ in range(layers))
+        self.distance_weight = nn.Parameter(torch.zeros(layers, num_heads)) if distance_bias else None
         ii, jj = torch.meshgrid(torch.arange(grid.height), torch.arange(grid.width), indexing="ij")
         i0, j0 = grid.agent_cell  # type: ignore[misc]
         centres = torch.stack([(ii - i0) * grid.resolution, (jj - j0) * grid.resolution], dim=-1).float()

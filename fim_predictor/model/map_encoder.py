@@ -6,7 +6,6 @@ import torch
 from torch import nn
 
 from fim_predictor.model.attention import mlp
-from fim_predictor.model.config import EncoderConfig
 
 LANE_INPUT_CHANNELS = 6  # x, y, dir_x, dir_y, dx to the previous point, dy
 
@@ -14,22 +13,23 @@ LANE_INPUT_CHANNELS = 6  # x, y, dir_x, dir_y, dx to the previous point, dy
 class MapEncoder(nn.Module):
     """PointNet over lane points: shared MLP, max-pool, concat the pooled feature back, shared MLP, max-pool.
 
-    With ``map_layers = S`` there are ``S`` such stages; the last max-pool gives the token. Lane-type and
+    With ``layers = S`` there are ``S`` such stages; the last max-pool gives the token. Lane-type and
     intersection embeddings are added to the token.
 
     Args:
-        config: Encoder settings.
         hidden: ``C``.
+        layers: ``S``, PointNet stages.
+        num_types: Size of the lane-type embedding.
     """
 
-    def __init__(self, config: EncoderConfig, hidden: int) -> None:
+    def __init__(self, hidden: int, *, layers: int, num_types: int) -> None:
         super().__init__()
         self.stages = nn.ModuleList()
         in_dim = LANE_INPUT_CHANNELS
-        for s in range(config.map_layers):
+        for s in range(layers):
             self.stages.append(mlp(in_dim if s == 0 else 2 * hidden, hidden, hidden))
         self.out = nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, hidden))
-        self.type_embedding = nn.Embedding(config.num_lane_types, hidden)
+        self.type_embedding = nn.Embedding(num_types, hidden)
         self.intersection_embedding = nn.Embedding(2, hidden)
 
     def forward(self, features: torch.Tensor, types: torch.Tensor, intersection: torch.Tensor) -> torch.Tensor:

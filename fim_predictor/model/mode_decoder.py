@@ -13,7 +13,7 @@ from torch import nn
 from torch.profiler import record_function
 
 from fim_predictor.model.attention import TransformerLayer, mlp
-from fim_predictor.model.config import DecoderConfig, EncoderConfig
+from fim_predictor.model.config import Head
 
 
 @dataclass
@@ -77,22 +77,40 @@ class ModeDecoder(nn.Module):
     logits from :class:`ScoreHead`.
 
     Args:
-        decoder: Decoder settings.
-        encoder: Encoder settings (heads, dropout for mode self-attention).
         hidden: ``C``.
+        head: ``"bimamba"``, ``"mamba"`` or ``"mlp"``.
+        mamba_layers: Mamba depth (ignored by ``"mlp"``).
+        mamba_state: Mamba ``d_state`` (ignored by ``"mlp"``).
+        mode_self_attention: Self-attention over the ``K`` mode tokens.
+        token_stride: ``r``, future steps per query token (each regresses ``r`` offsets).
+        relative_scores: The relative form of :class:`ScoreHead`.
+        num_heads: Heads of the mode self-attention.
+        dropout: Dropout of the mode self-attention.
     """
 
-    def __init__(self, decoder: DecoderConfig, encoder: EncoderConfig, hidden: int) -> None:
+    def __init__(
+        self,
+        hidden: int,
+        *,
+        head: Head,
+        mamba_layers: int,
+        mamba_state: int,
+        mode_self_attention: bool,
+        token_stride: int,
+        relative_scores: bool,
+        num_heads: int,
+        dropout: float,
+    ) -> None:
         super().__init__()
-        self.head = decoder.head
+        self.head = head
         if self.head in ("mamba", "bimamba"):
             from fim_predictor.model.mamba import Mamba, MambaConfig
 
             self.mamba = Mamba(
                 MambaConfig(
                     d_model=hidden,
-                    n_layers=decoder.mamba_layers,
-                    d_state=decoder.mamba_state,
+                    n_layers=mamba_layers,
+                    d_state=mamba_state,
                     bidirectional=self.head == "bimamba",
                 )
             )
@@ -102,20 +120,16 @@ class ModeDecoder(nn.Module):
         else:
             self.step_mlp = mlp(hidden, hidden, hidden)
             self.pool_mlp = mlp(hidden, hidden, hidden)
-        self.mode_attention = (
-            TransformerLayer(hidden, encoder.num_heads, encoder.dropout, cross=False)
-            if decoder.mode_self_attention
-            else None
-        )
-        self.stride = decoder.token_stride
+        self.mode_attention = TransformerLayer(hidden, num_heads, dropout, cross=False) if mode_self_attention else None
+        self.stride = token_stride
         self.offset_head = mlp(hidden, hidden, 2 * self.stride)
-        self.score_head = ScoreHead(hidden, relative=decoder.relative_scores)
+        self.score_head = ScoreHead(hidden, relative=relative_scores)
 
     def forward(self, queries: torch.Tensor, size_fraction: torch.Tensor) -> ModeOutput:
         """Decode modes.
 
         Args:
-            queries: ``[B, K, Tf / r, C]`` trajectory queries, one per ``r = decoder.token_stride`` steps.
+            queries: ``[B, K, Tf / r, C]`` trajectory queries, one per ``r = token_stride`` steps.
             size_fraction: ``[B, K]`` cluster sizes / L.
 
         Returns:

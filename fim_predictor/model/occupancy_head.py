@@ -8,8 +8,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fim_predictor.model.config import OGMConfig
-
 
 def _block(in_ch: int, out_ch: int) -> nn.Sequential:
     return nn.Sequential(
@@ -30,23 +28,28 @@ class OccupancyHead(nn.Module):
     starts at the RetinaNet prior ``-log(99)`` (1% occupancy).
 
     Args:
-        config: OGM settings.
         hidden: ``C`` (the input has ``C + 1`` channels: grid tokens and the reward map).
+        steps: ``T_ogm``, occupancy frames out.
+        base_channels: Channels of the first level (doubling per level).
+        levels: Stride-2 down-sampling levels.
+        detach_reward: Read the reward map detached (the occupancy loss then does not shape the reward).
     """
 
-    def __init__(self, config: OGMConfig, hidden: int) -> None:
+    def __init__(
+        self, hidden: int, *, steps: int, base_channels: int, levels: int, detach_reward: bool = False
+    ) -> None:
         super().__init__()
-        self.detach_reward = config.detach_reward
-        widths = [config.base_channels * 2**level for level in range(config.levels + 1)]
+        self.detach_reward = detach_reward
+        widths = [base_channels * 2**level for level in range(levels + 1)]
         self.inp = _block(hidden + 1, widths[0])
         self.down = nn.ModuleList(
             nn.Sequential(
                 nn.Conv2d(widths[k], widths[k + 1], 3, stride=2, padding=1), _block(widths[k + 1], widths[k + 1])
             )
-            for k in range(config.levels)
+            for k in range(levels)
         )
-        self.up = nn.ModuleList(_block(widths[k + 1] + widths[k], widths[k]) for k in reversed(range(config.levels)))
-        self.out = nn.Conv2d(widths[0], config.steps, 1)
+        self.up = nn.ModuleList(_block(widths[k + 1] + widths[k], widths[k]) for k in reversed(range(levels)))
+        self.out = nn.Conv2d(widths[0], steps, 1)
         nn.init.constant_(self.out.bias, -math.log(99.0))
 
     def forward(self, grid_tokens: torch.Tensor, reward: torch.Tensor | None, shape: tuple[int, int]) -> torch.Tensor:

@@ -13,7 +13,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from fim_predictor.model.attention import TransformerLayer, mlp
-from fim_predictor.model.config import DecoderConfig, EncoderConfig
 from fim_predictor.model.context_encoder import Context
 from fim_predictor.model.qirl_head import Reasoning
 
@@ -76,17 +75,20 @@ class ProposalDecoder(nn.Module):
     Query of proposal ``l``: with reasoning, a learnable query ``[C]`` (shared by all proposals, since ``L``
     differs between training and evaluation) plus the max-pool of its GRT's ``e``, so each query is anchored
     on nothing but its own GRT; without reasoning (``reasoner="none"``) a learnable ``[L, C]`` query. It
-    cross-attends to the context (``proposal_context_attention``; always for ``none``), then to its own GRT's
-    fused tokens; an MLP regresses ``[Tf, 2]`` (times ``decoder.output_scale`` metres).
+    cross-attends to the context (``context_attention``; always for ``none``), then to its own GRT's
+    fused tokens; an MLP regresses ``[Tf, 2]`` (times ``output_scale`` metres).
 
-    Query inputs (``decoder.query_inputs``): each query also adds ``MLP(its anchor at ANCHOR_POINTS steps / 20 m)``
+    Query inputs (``query_inputs``): each query also adds ``MLP(its anchor at ANCHOR_POINTS steps / 20 m)``
     and ``MLP(target token)``, so a proposal knows the trajectory it is a residual of (its own GRT's, with
     ``decoder.anchor="grt"``) and the target's state (speed) without having to find them by attention.
 
     Args:
-        decoder: Decoder settings.
-        encoder: Encoder settings (heads, dropout).
         hidden: ``C``.
+        future_steps: ``Tf``, steps each proposal regresses.
+        num_heads: Attention heads.
+        dropout: Dropout of the attention and feed-forward blocks.
+        output_scale: Metres per unit of the regression head's output.
+        context_attention: Queries also cross-attend to the context (always without reasoning).
         reasoning_steps: ``S``, tokens per reasoning sequence (``H_plan + 1`` for QIRL, 1 for C.A., 0 for none).
         num_queries: ``L`` learnable queries when ``reasoning_steps == 0``.
         has_positions: Whether the reasoning comes with positions (QIRL's GRTs).
@@ -97,10 +99,13 @@ class ProposalDecoder(nn.Module):
 
     def __init__(
         self,
-        decoder: DecoderConfig,
-        encoder: EncoderConfig,
         hidden: int,
         *,
+        future_steps: int,
+        num_heads: int,
+        dropout: float,
+        output_scale: float = 1.0,
+        context_attention: bool = True,
         reasoning_steps: int,
         num_queries: int,
         has_positions: bool = False,
@@ -109,8 +114,8 @@ class ProposalDecoder(nn.Module):
         has_path: bool = False,
     ) -> None:
         super().__init__()
-        self.future_steps = decoder.future_steps
-        self.output_scale = decoder.output_scale
+        self.future_steps = future_steps
+        self.output_scale = output_scale
         self.has_reasoning = reasoning_steps > 0
         # True: project the read layer's memory once per distinct (scene, cell, step) (see the class docstring);
         # False: the plain path (kept as the reference of the tests).
@@ -120,18 +125,18 @@ class ProposalDecoder(nn.Module):
             self.position_mlp = mlp(2, hidden, hidden) if has_positions else None
             self.fuse = mlp(hidden, hidden, hidden)
             self.step_embedding = nn.Parameter(torch.zeros(reasoning_steps, hidden))  # [S, C]
-            self.read = TransformerLayer(hidden, encoder.num_heads, encoder.dropout)
+            self.read = TransformerLayer(hidden, num_heads, dropout)
             self.base_query = nn.Parameter(torch.randn(hidden) * 0.02)  # [C], shared: L varies train/eval
         else:
             self.queries = nn.Parameter(torch.randn(num_queries, hidden) * 0.02)  # [L, C]
-        self.use_context = decoder.proposal_context_attention or not self.has_reasoning
+        self.use_context = context_attention or not self.has_reasoning
         if self.use_context:
-            self.context_attention = TransformerLayer(hidden, encoder.num_heads, encoder.dropout)
-        self.head = mlp(hidden, 2 * hidden, 2 * decoder.future_steps)
+            self.context_attention = TransformerLayer(hidden, num_heads, dropout)
+        self.head = mlp(hidden, 2 * hidden, 2 * future_steps)
         self.anchor_mlp = mlp(2 * ANCHOR_POINTS, hidden, hidden) if query_inputs and has_anchor else None
         self.target_mlp = mlp(hidden, hidden, hidden) if query_inputs else None
         self.path_mlp = mlp(2 * ANCHOR_POINTS, hidden, hidden) if query_inputs and has_path else None
-        steps = torch.linspace(0, decoder.future_steps - 1, ANCHOR_POINTS).round().long()  # [P]
+        steps = torch.linspace(0, future_steps - 1, ANCHOR_POINTS).round().long()  # [P]
         self.register_buffer("anchor_steps", steps, persistent=False)
 
     def query_terms(

@@ -12,8 +12,8 @@ import torch
 from torch import nn
 from torch.profiler import record_function
 
+from fim_env.grid import GridSpec
 from fim_irl import MOVES_8, SoftVIResult, maxent_nll, prepare_demo, sample_rollouts, soft_value_iteration
-from fim_predictor.model.config import GridConfig, QIRLConfig
 
 
 @dataclass
@@ -124,29 +124,33 @@ class QIRLHead(nn.Module):
     grid tokens, while the reward is shaped by the IRL loss (and the OGM loss, which reads it).
 
     Args:
-        config: QIRL settings.
-        grid: Grid settings.
         hidden: ``C``.
+        grid: The grid geometry (``H x W`` cells, the agent cell every GRT starts in).
+        plan_horizon: ``H_plan``, moves of every GRT.
+        reward_layers: 1x1 convolutions of the reward head.
+        demo_rollouts: In training, this many GRTs are replaced by the demonstration path (0: none).
     """
 
-    def __init__(self, config: QIRLConfig, grid: GridConfig, hidden: int) -> None:
+    def __init__(
+        self, hidden: int, *, grid: GridSpec, plan_horizon: int, reward_layers: int, demo_rollouts: int = 0
+    ) -> None:
         super().__init__()
-        self.config = config
-        self.grid = grid
-        self.spec = grid.spec
-        self.reward_head = RewardHead(hidden, config.reward_layers)
+        self.spec = grid
+        self.plan_horizon = plan_horizon
+        self.demo_rollouts = demo_rollouts
+        self.reward_head = RewardHead(hidden, reward_layers)
         ii, jj = torch.meshgrid(torch.arange(grid.height), torch.arange(grid.width), indexing="ij")
         cells = torch.stack([ii, jj], dim=-1).reshape(-1, 2)  # [H*W, 2]
         self.register_buffer("cell_positions", self.spec.cells_to_metres(cells).float(), persistent=False)
 
     def start_cells(self, batch_size: int, device: torch.device) -> torch.Tensor:
         """``[B, 2]`` long agent cells."""
-        return torch.tensor(self.grid.agent_cell, device=device).expand(batch_size, 2)  # [B, 2]
+        return torch.tensor(self.spec.agent_cell, device=device).expand(batch_size, 2)  # [B, 2]
 
     def reward(self, grid_tokens: torch.Tensor) -> torch.Tensor:
         """``[B, H*W, C]`` grid tokens -> ``[B, H, W]`` reward."""
         b, _, c = grid_tokens.shape
-        grid_map = grid_tokens.transpose(1, 2).reshape(b, c, self.grid.height, self.grid.width)  # [B, C, H, W]
+        grid_map = grid_tokens.transpose(1, 2).reshape(b, c, self.spec.height, self.spec.width)  # [B, C, H, W]
         return self.reward_head(grid_map)  # [B, H, W]
 
     def forward(
@@ -171,7 +175,7 @@ class QIRLHead(nn.Module):
             :class:`Reasoning`; its :meth:`~Reasoning.sequence_tokens` are ``[B, L, H_plan + 1, C]``.
         """
         b = grid_tokens.shape[0]
-        horizon = self.grid.plan_horizon
+        horizon = self.plan_horizon
         with record_function("fim/reward_head"):
             reward = self.reward(grid_tokens)  # [B, H, W]
         start = self.start_cells(b, grid_tokens.device)  # [B, 2]
@@ -188,12 +192,12 @@ class QIRLHead(nn.Module):
             with torch.no_grad():
                 paths = sample_rollouts(solved, num_samples=num_rollouts, generator=generator)
             cells = paths.cells  # [B, L, T+1, 2]
-            forced = self.config.demo_rollouts if self.training and demo_path is not None else 0
-            if forced > 0:  # teacher forcing: the first GRTs are the demonstration (qirl.demo_rollouts)
+            forced = self.demo_rollouts if self.training and demo_path is not None else 0
+            if forced > 0:  # teacher forcing: the first GRTs are the demonstration (demo_rollouts)
                 demo = demo_path.to(cells.dtype)[:, None].expand(-1, forced, -1, -1)  # [B, n, T+1, 2]
                 cells = torch.cat([demo, cells[:, forced:]], dim=1)  # [B, L, T+1, 2]
             positions = self.spec.cells_to_metres(cells).to(grid_tokens.dtype)  # [B, L, T+1, 2]
-            index = cells[..., 0] * self.grid.width + cells[..., 1]  # [B, L, T+1]
+            index = cells[..., 0] * self.spec.width + cells[..., 1]  # [B, L, T+1]
         return Reasoning(
             tokens=None,
             positions=positions,

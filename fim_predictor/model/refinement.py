@@ -6,7 +6,6 @@ import torch
 from torch import nn
 
 from fim_predictor.model.attention import TransformerLayer, mlp
-from fim_predictor.model.config import DecoderConfig, EncoderConfig
 from fim_predictor.model.context_encoder import Context
 
 TRAJECTORY_SCALE = 10.0  # metres; proposal positions are divided by this before their MLP
@@ -16,29 +15,32 @@ class TrajectoryQueries(nn.Module):
     """Trajectory queries from the proposals, refined by cross-attention to the context.
 
     Trajectory queries ``Q_T [B, K, Tf / r, C]`` = ``MLP(proposal positions / 10 m) + step embedding + mode
-    feature``, one token per ``r = decoder.token_stride`` consecutive steps (their ``r`` positions concatenated),
-    then ``refine_layers`` pre-norm cross-attention layers over the context (all ``K * Tf`` queries
+    feature``, one token per ``r = token_stride`` consecutive steps (their ``r`` positions concatenated),
+    then ``layers`` pre-norm cross-attention layers over the context (all ``K * Tf / r`` queries
     of a scene at once, keys carrying the context pose embedding).
 
     Proposals are detached first (QCNet), so the refinement losses do not move the proposals through their
     positions; they do reach the proposal decoder through the (cluster-averaged) mode features.
 
     Args:
-        decoder: Decoder settings.
-        encoder: Encoder settings (heads, dropout).
         hidden: ``C``.
+        future_steps: ``Tf`` (a multiple of ``token_stride``).
+        token_stride: ``r``, future steps per query token.
+        layers: Cross-attention layers over the context (0: none).
+        num_heads: Attention heads.
+        dropout: Dropout of the attention and feed-forward blocks.
     """
 
-    def __init__(self, decoder: DecoderConfig, encoder: EncoderConfig, hidden: int) -> None:
+    def __init__(
+        self, hidden: int, *, future_steps: int, token_stride: int, layers: int, num_heads: int, dropout: float
+    ) -> None:
         super().__init__()
-        self.stride = decoder.token_stride
+        self.stride = token_stride
         self.position_mlp = mlp(2 * self.stride, hidden, hidden)
-        tokens = decoder.future_steps // self.stride
+        tokens = future_steps // self.stride
         self.step_embedding = nn.Parameter(torch.randn(tokens, hidden) * 0.02)  # [Tf / r, C]
         self.mode_mlp = mlp(hidden, hidden, hidden)
-        self.layers = nn.ModuleList(
-            TransformerLayer(hidden, encoder.num_heads, encoder.dropout) for _ in range(decoder.refine_layers)
-        )
+        self.layers = nn.ModuleList(TransformerLayer(hidden, num_heads, dropout) for _ in range(layers))
 
     def forward(self, proposals: torch.Tensor, mode_features: torch.Tensor, context: Context) -> torch.Tensor:
         """Trajectory queries.

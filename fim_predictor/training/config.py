@@ -24,7 +24,7 @@ from typing import Any
 
 import yaml
 
-from fim_predictor.checkpoint import config_from_dict, config_to_dict
+from fim_predictor.checkpoint import model_config_from_dict, model_config_to_dict
 from fim_predictor.model.config import FiMConfig, preset_config
 
 __all__ = ["DEFAULTS", "ConfigError", "apply_overrides", "load_config", "model_config", "parse_value", "resolve"]
@@ -255,7 +255,7 @@ def resolve(config: dict[str, Any]) -> dict[str, Any]:
     if sorted(o["piecewise_epochs"]) != list(o["piecewise_epochs"]):
         raise ConfigError("optim.piecewise_epochs must be increasing")
     model = model_config(config)
-    config["model"] = {"preset": config["model"].get("preset", "highway"), **config_to_dict(model)}
+    config["model"] = {"preset": config["model"].get("preset", "highway"), **model_config_to_dict(model)}
     if config["data"]["source"] == "shards":
         for split in ("train", "val"):
             if not config["data"][split]:
@@ -342,13 +342,12 @@ def model_config(config: dict[str, Any]) -> FiMConfig:
         decoder.setdefault("anchor", "cv" if cv else "none")
         section["decoder"] = decoder
     try:
-        base = config_to_dict(preset_config(name))
+        base = model_config_to_dict(preset_config(name))
         grid = section.get("grid") or {}
         if ("height" in grid or "width" in grid) and "agent_cell" not in grid:
-            base["grid"]["agent_cell"] = None  # re-derive the agent cell for the new grid size
-        base["decoder"]["num_proposal_queries"] = None  # derived (= training rollouts) unless set
+            base["grid"]["agent_cell"] = None  # GridSpec places the agent cell of the new grid size
         _deep_update(base, section, "model.")
-        return config_from_dict(base)
+        return model_config_from_dict(base)
     except (ValueError, TypeError) as error:
         if isinstance(error, ConfigError):
             raise

@@ -25,6 +25,7 @@ from fim_predictor.data.dataset import ShardDataset, collate_samples
 from fim_predictor.data.presets import preset
 from fim_predictor.data.sources import SourceOptions
 from fim_predictor.model.config import FiMConfig
+from fim_predictor.model.contract import check_compatible
 
 __all__ = [
     "EmptySplitError",
@@ -74,12 +75,13 @@ def prepare_splits(
 
     Raises:
         EmptySplitError: If a split has no samples (naming it).
-        ValueError: If shards were built for other sample settings than the model needs.
+        ValueError: If shards were built for other sample settings than the model needs
+            (:func:`~fim_predictor.model.contract.check_compatible`).
     """
     config = sample_config_for(model, data)
     if data["source"] == "shards":
-        train = _open_split("train", Path(data["train"]), config, data["cache_shards"])
-        val = _open_split("val", Path(data["val"]), config, data["cache_shards"])
+        train = _open_split("train", Path(data["train"]), model, data["cache_shards"])
+        val = _open_split("val", Path(data["val"]), model, data["cache_shards"])
         groups = [int(s["samples"]) for s in train.index["shards"]]
         return Splits(train, val, groups, {"train": str(data["train"]), "val": str(data["val"])})
     hw = data["highway"]
@@ -92,7 +94,7 @@ def prepare_splits(
         root = cache / split
         if is_main:
             _build_highway(hw, config, root, wanted, hw["seed"] + seed_offset, progress)
-        ds = _open_split(split, root, config, data["cache_shards"])
+        ds = _open_split(split, root, model, data["cache_shards"])
         splits[split] = Subset(ds, _spread(len(ds), wanted).tolist())
     describe = {"cache": str(cache), "train": len(splits["train"]), "val": len(splits["val"])}
     return Splits(splits["train"], splits["val"], None, describe)
@@ -119,22 +121,14 @@ def _spread(available: int, wanted: int) -> np.ndarray:
     return np.unique(np.linspace(0, available - 1, wanted).round().astype(np.int64))
 
 
-def _open_split(split: str, root: Path, config: SampleConfig, cache_shards: int) -> ShardDataset:
+def _open_split(split: str, root: Path, model: FiMConfig, cache_shards: int) -> ShardDataset:
     try:
         ds = ShardDataset(root, cache_shards=cache_shards)
     except FiMDataError as error:
         raise ValueError(f"data split {split!r} ({root}): {error}") from error
     if len(ds) == 0:
         raise EmptySplitError(f"data split {split!r} ({root}) is empty: it holds no samples")
-    stored = dataclasses.asdict(ds.config)
-    wanted = dataclasses.asdict(config)
-    keys = ("history_steps", "future_steps", "demo_future_steps", "grid", "plan_horizon", "ogm_steps")
-    diff = [k for k in keys if stored[k] != wanted[k]]
-    if stored["long_future_steps"] < wanted["demo_future_steps"]:
-        diff.append("long_future_steps")
-    if diff:
-        shown = ", ".join(f"{k} (data {stored[k]!r}, model {wanted[k]!r})" for k in diff)
-        raise ValueError(f"data split {split!r} ({root}) was built for another model: {shown}")
+    check_compatible(model, ds.config, where=f"data split {split!r} ({root})")
     return ds
 
 
