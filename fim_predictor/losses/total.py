@@ -31,7 +31,9 @@ class FiMLoss:
         reg_all: WTA Huber of all L proposals before clustering (every proposal can win).
         reg_refined: WTA Huber of the refined trajectories (``loss.refined_winner``: their own winner, or the
             proposals', QCNet).
-        cls: Max-margin classification (+ ``loss.cls_ce_weight`` x cross-entropy on the winner).
+        cls: Max-margin classification (+ ``loss.cls_ce_weight`` x cross-entropy on the winner; with
+            ``decoder.member_weights`` + ``loss.member_ce_weight`` x cross-entropy of the member logits on the
+            proposal of smallest average error among all ``L``).
     """
 
     total: torch.Tensor
@@ -85,6 +87,9 @@ def fim_loss(output: FiMOutput, batch: Batch, config: FiMConfig) -> FiMLoss:
     cls = max_margin_loss(scores, errors, threshold=lc.cls_threshold, min_gap=lc.cls_min_gap, margin=lc.cls_margin)
     if lc.cls_ce_weight > 0:  # NLL of the final trajectories' winner, a gradient on every sample
         cls = cls + lc.cls_ce_weight * F.cross_entropy(output.logits, errors.argmin(dim=1))
+    if output.member_logits is not None and lc.member_ce_weight > 0:  # which proposal follows the truth best
+        best = winner_index(output.all_proposals.detach(), target, mask, "ade")  # [B] of L
+        cls = cls + lc.member_ce_weight * F.cross_entropy(output.member_logits, best)
     irl = zero
     if output.irl_nll is not None:
         irl = output.irl_nll.mean()

@@ -300,6 +300,12 @@ class LossConfig:
             trajectory (1.0; 0.0 = the K means only, as before this option).
         refined_winner: Winner of the refined-trajectory regression: ``"own"`` (the refined mode closest to the
             ground truth, a residual target of its own) or ``"proposal"`` (the proposals' winner, QCNet).
+        member_ce_weight: Weight of a cross-entropy of the member logits (``decoder.member_weights``) on the
+            proposal of smallest average error among all ``L``, added to ``L_CLS``: the scores that weight each
+            cluster's members learn on every sample which proposals follow the truth, not only through the winning
+            mode (their features are detached, so this head does not move the proposals). The average error, not the
+            endpoint one: with the endpoint winner as target the weights chose members that end well and wander on
+            the way (minADE_6 1.55 -> 1.83 m on the quickstart, benchmarks/RESULTS.md).
         focal_alpha: Focal loss ``alpha`` (0.25).
         focal_gamma: Focal loss ``gamma`` (2.0).
         focal_normalization: ``"positives"`` (sum / number of occupied cells, RetinaNet) or ``"mean"``
@@ -318,6 +324,7 @@ class LossConfig:
     cls_ce_weight: float = 1.0
     proposal_weight: float = 1.0
     refined_winner: Literal["own", "proposal"] = "own"
+    member_ce_weight: float = 1.0
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     focal_normalization: Literal["positives", "mean"] = "positives"
@@ -331,7 +338,17 @@ class LossConfig:
             raise ValueError(f"focal_normalization must be 'positives' or 'mean', got {self.focal_normalization!r}")
         if self.refined_winner not in ("own", "proposal"):
             raise ValueError(f"refined_winner must be 'own' or 'proposal', got {self.refined_winner!r}")
-        if min(self.ogm_weight, self.reg_weight, self.cls_weight, self.cls_ce_weight, self.proposal_weight) < 0:
+        if (
+            min(
+                self.ogm_weight,
+                self.reg_weight,
+                self.cls_weight,
+                self.cls_ce_weight,
+                self.proposal_weight,
+                self.member_ce_weight,
+            )
+            < 0
+        ):
             raise ValueError("loss weights must be >= 0")
 
 

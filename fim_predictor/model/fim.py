@@ -236,6 +236,7 @@ class FiMModel(nn.Module):
                 grid_tokens = self.grid_queries(context)  # [B, H*W, C]
         num = cfg.num_proposals(self.training)
         reasoning: Reasoning | None = None
+        member_logits = None
         if self.qirl is not None:  # scopes fim/reward_head, fim/irl_solve, fim/rollouts inside
             reasoning = self.qirl(
                 grid_tokens,
@@ -269,7 +270,8 @@ class FiMModel(nn.Module):
             with record_function("fim/refinement"):
                 base = centres.detach()  # [B, K, Tf, 2]
                 if self.member_weights is not None:
-                    base = self.member_weights(all_props, proposals.features, clusters.weights)  # [B, K, Tf, 2]
+                    member_logits = self.member_weights.scores(proposals.features.detach())  # [B, L]
+                    base = self.member_weights(all_props, member_logits, clusters.weights)  # [B, K, Tf, 2]
                 queries = self.trajectory_queries(base, features, context)  # [B, K, Tf, C]
             with record_function("fim/mode_decoder"):  # scope fim/mamba inside
                 modes = self.mode_decoder(queries, fraction)  # offsets [B, K, Tf, 2], logits [B, K]
@@ -298,6 +300,7 @@ class FiMModel(nn.Module):
             grt_positions=None if reasoning is None else reasoning.positions,
             occupancy_logits=occupancy,
             irl_nll=None if reasoning is None else reasoning.irl_nll,
+            member_logits=member_logits,
         )
 
     def loss(self, batch: Batch, output: FiMOutput) -> FiMLoss:

@@ -5,7 +5,9 @@ so the ``L`` of them cover the future far better than their ``K`` means (on the 
 minFDE over all 32-64 proposals was 2.1 m against 3.3 m for the six means), and a mean of a fan of plans lies
 between them. A learned score per proposal, softmax-normalised within each cluster, lets a mode move toward the
 members its features make likely, anywhere in the hull of its cluster; with equal scores (the initialisation)
-it is exactly the K-means mean.
+it is exactly the K-means mean. The scores read the proposal features detached and learn from two signals: the
+refined-trajectory regression through the winning mode, and on every sample a cross-entropy on the proposal that
+follows the truth best (``loss.member_ce_weight``, :mod:`fim_predictor.losses.total`).
 """
 
 from __future__ import annotations
@@ -34,12 +36,16 @@ class MemberWeights(nn.Module):
         nn.init.zeros_(self.score[-1].weight)  # equal scores at the start: the K-means means
         nn.init.zeros_(self.score[-1].bias)
 
-    def forward(self, proposals: torch.Tensor, features: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    def scores(self, features: torch.Tensor) -> torch.Tensor:
+        """``[B, L, C]`` proposal features -> ``[B, L]`` member logits."""
+        return self.score(features)[..., 0]  # [B, L]
+
+    def forward(self, proposals: torch.Tensor, score: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         """Re-weighted cluster means.
 
         Args:
             proposals: ``[B, L, Tf, 2]`` every proposal.
-            features: ``[B, L, C]`` their features.
+            score: ``[B, L]`` their logits (:meth:`scores`).
             weights: ``[B, K, L]`` the K-means averaging weights (``> 0`` on a cluster's members; an empty
                 cluster holds its seed proposal).
 
@@ -47,7 +53,6 @@ class MemberWeights(nn.Module):
             ``[B, K, Tf, 2]``.
         """
         b, n, tf, _ = proposals.shape
-        score = self.score(features)[..., 0]  # [B, L]
         member = weights > 0  # [B, K, L]
         logits = torch.where(member, score[:, None, :], torch.full_like(score[:, None, :], NO_MEMBER))  # [B, K, L]
         w = torch.softmax(logits, dim=-1)  # [B, K, L]

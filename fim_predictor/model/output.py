@@ -24,6 +24,8 @@ class FiMOutput:
         grt_positions: ``[B, L, H_plan + 1, 2]`` GRT cell centres in metres (``qirl``), else None.
         occupancy_logits: ``[B, T_ogm, H, W]`` (``use_ogm``), else None.
         irl_nll: ``[B]`` MaxEnt NLL of the demo paths, not normalised (``qirl``), else None.
+        member_logits: ``[B, L]`` logits of the proposals as members of their clusters
+            (``decoder.member_weights``), else None.
     """
 
     trajectories: torch.Tensor
@@ -37,3 +39,4 @@ class FiMOutput:
     grt_positions: torch.Tensor | None = None
     occupancy_logits: torch.Tensor | None = None
     irl_nll: torch.Tensor | None = None
+    member_logits: torch.Tensor | None = None
