@@ -14,6 +14,7 @@ script that runs another checkout's packages can use it too.
 from __future__ import annotations
 
 import datetime
+import json
 import os
 import platform
 import subprocess
@@ -45,6 +46,7 @@ __all__ = [
     "model_predictor",
     "shared_data_root",
     "utc_stamp",
+    "write_report",
 ]
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -187,6 +189,16 @@ def append_results(text: str, *, title: str | None = None, path: Path = RESULTS)
     with path.open("a") as handle:
         handle.write(("\n" if previous.strip() else "") + text.rstrip("\n") + "\n")
     return path
+
+
+def write_report(out: Path, results: Mapping[str, Any], markdown: str) -> None:
+    """Write ``out/results.json`` and ``out/results.md`` (each written whole, then renamed) and print the markdown."""
+    from fim_predictor.submissions._io import atomic_write
+
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in (("results.json", json.dumps(results, indent=1)), ("results.md", markdown)):
+        atomic_write(out / name, lambda tmp, text=text: tmp.write_text(text))
+    print(markdown)
 
 
 # ------------------------------------------------------------------------------------------------- predictors

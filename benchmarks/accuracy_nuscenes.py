@@ -57,6 +57,7 @@ from benchmarks._common import (  # noqa: E402
     load_average,
     model_predictor,
     shared_data_root,
+    write_report,
 )
 from benchmarks._common import baseline_predictors as shared_baselines  # noqa: E402
 from benchmarks._common import machine_info as shared_machine_info  # noqa: E402
@@ -479,11 +480,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "wall_seconds": time.perf_counter() - start,
         "load_average_end": load_average(),
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    md = render_markdown(results)
-    (out / "results.md").write_text(md)
-    print(md)
+    write_report(out, results, render_markdown(results))
     return results
 
 

@@ -80,7 +80,7 @@ if "benchmarks" not in sys.modules:  # run as a file: the repository root makes 
     sys.path.append(str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import accuracy_nuscenes as nus  # noqa: E402
-from benchmarks._common import ROOT, command_line, load_average, shared_data_root  # noqa: E402
+from benchmarks._common import ROOT, command_line, load_average, shared_data_root, write_report  # noqa: E402
 from fim_env.errors import FiMDataError  # noqa: E402
 from fim_env.sample import SampleConfig, build_sample  # noqa: E402
 from fim_env.scenes import AgentType, Scene  # noqa: E402
@@ -775,11 +775,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "wall_seconds": time.perf_counter() - start,
         "load_average_end": load_average(),
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    md = render_markdown(results)
-    (out / "results.md").write_text(md)
-    print(md)
+    write_report(out, results, render_markdown(results))
     return results
 
 
