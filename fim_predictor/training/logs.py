@@ -1,7 +1,8 @@
 """Run logs: CSV files (one row per step / validation) and TensorBoard scalars, written by rank 0 only.
 
-``train_log.csv``: ``step, epoch, lr, total, irl, ogm, reg_proposal, reg_refined, cls, grad_norm, samples_per_s,
-skipped`` (loss terms averaged over ranks, full float precision). ``val_log.csv``: ``step, epoch`` and every
+``train_log.csv``: ``step, epoch, lr, total, irl, ogm, reg_proposal, reg_all, reg_refined, cls, grad_norm, spread,
+far_share, samples_per_s, skipped`` (loss terms averaged over ranks, full float precision; ``spread`` and
+``far_share`` the batch's mode diversity). ``val_log.csv``: ``step, epoch`` and every
 validation metric (the model's, and constant velocity's with a ``cv/`` prefix). On resume, rows past the
 checkpoint's step (written by the interrupted run after its last checkpoint) are dropped, and TensorBoard purges
 them too, so the logs read like one uninterrupted run.
