@@ -324,6 +324,34 @@ def train_or_reuse(config: dict[str, Any], fresh: bool) -> tuple[dict[str, Any],
     return dict(result.__dict__), False
 
 
+def train_run(
+    config: dict[str, Any], variant: str, seed: int, run_dir: Path, *, fresh: bool
+) -> tuple[Predictor, dict[str, Any]]:
+    """Train one run (or reuse it, :func:`train_or_reuse`): the predictor of its ``last.pt`` and its record.
+
+    The record (for ``results.json``) holds the variant, seed, folder, epochs, steps, training seconds (the stored
+    run's when reused), whether it was reused and, for ``finetune``, what ``init_from`` loaded.
+    """
+    tick = time.perf_counter()
+    summary, reused = train_or_reuse(config, fresh)
+    wall = time.perf_counter() - tick
+    init = None
+    if variant == "finetune":
+        init = json.loads((run_dir / "init_from.json").read_text())
+        init.pop("loaded_names", None)
+    record = {
+        "variant": variant,
+        "seed": seed,
+        "out": str(run_dir),
+        "epochs": config["train"]["epochs"],
+        "steps": summary.get("step"),
+        "train_seconds": float(summary.get("seconds", 0.0)) if reused else wall,
+        "reused": reused,
+        "init_from": init,
+    }
+    return model_predictor(load_model(run_dir / "last.pt", device="cpu")), record
+
+
 def aggregate(values: list[float]) -> dict[str, Any]:
     """Mean, sample standard deviation (ddof 1; 0 for one value) and the values."""
     finite = [v for v in values if math.isfinite(v)]
@@ -426,28 +454,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for seed in args.seeds:
             run_dir = out / "runs" / f"{variant}_seed{seed}"
             config = run_config(args, variant, seed, train_dir, eval_dir, run_dir)
-            tick = time.perf_counter()
-            summary, reused = train_or_reuse(config, args.fresh)
-            wall = time.perf_counter() - tick
-            train_seconds += float(summary.get("seconds", 0.0)) if reused else wall
-            model = load_model(run_dir / "last.pt", device="cpu")
-            predictors[f"{variant}/{seed}"] = model_predictor(model)
-            init = None
-            if variant == "finetune":
-                init = json.loads((run_dir / "init_from.json").read_text())
-                init.pop("loaded_names", None)
-            runs.append(
-                {
-                    "variant": variant,
-                    "seed": seed,
-                    "out": str(run_dir),
-                    "steps": summary.get("step"),
-                    "train_seconds": summary.get("seconds"),
-                    "reused": reused,
-                    "init_from": init,
-                }
-            )
-            print(f"{variant} seed {seed}: {summary.get('step')} steps, {summary.get('seconds', 0):.0f} s", flush=True)
+            predictors[f"{variant}/{seed}"], record = train_run(config, variant, seed, run_dir, fresh=args.fresh)
+            train_seconds += record["train_seconds"]
+            runs.append(record)
+            print(f"{variant} seed {seed}: {record['steps']} steps, {record['train_seconds']:.0f} s", flush=True)
     tick = time.perf_counter()
     scored = score(eval_set, {**predictors, **baseline_predictors()}, batch_size=args.batch_size, limit=args.limit)
     eval_seconds = time.perf_counter() - tick

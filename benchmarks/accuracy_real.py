@@ -84,7 +84,6 @@ from benchmarks._common import ROOT, command_line, load_average, shared_data_roo
 from fim_env.errors import FiMDataError  # noqa: E402
 from fim_env.sample import SampleConfig, build_sample  # noqa: E402
 from fim_env.scenes import AgentType, Scene  # noqa: E402
-from fim_predictor.checkpoint import load_model  # noqa: E402
 from fim_predictor.data.builder import FORMAT_VERSION, sample_config_to_dict, sample_problem, stack_samples  # noqa: E402
 from fim_predictor.data.dataset import ShardDataset  # noqa: E402
 from fim_predictor.data.sources import SourceOptions, unit_scenes  # noqa: E402
@@ -631,29 +630,13 @@ def run_dataset(spec: DatasetSpec, args: argparse.Namespace, root: Path, out: Pa
         for seed in args.seeds:
             run_dir = out / "runs" / f"{variant}_seed{seed}"
             config = nus.run_config(run_args, variant, seed, train_dir, val_dir, run_dir)
-            tick = time.perf_counter()
-            summary, reused = nus.train_or_reuse(config, args.fresh)
-            wall = time.perf_counter() - tick
-            seconds = float(summary.get("seconds", 0.0)) if reused else wall
-            train_seconds += seconds
-            predictors[f"{variant}/{seed}"] = nus.model_predictor(load_model(run_dir / "last.pt", device="cpu"))
-            init = None
-            if variant == "finetune":
-                init = json.loads((run_dir / "init_from.json").read_text())
-                init.pop("loaded_names", None)
-            runs.append(
-                {
-                    "variant": variant,
-                    "seed": seed,
-                    "out": str(run_dir),
-                    "epochs": config["train"]["epochs"],
-                    "steps": summary.get("step"),
-                    "train_seconds": seconds,
-                    "reused": reused,
-                    "init_from": init,
-                }
+            predictors[f"{variant}/{seed}"], record = nus.train_run(config, variant, seed, run_dir, fresh=args.fresh)
+            train_seconds += record["train_seconds"]
+            runs.append(record)
+            print(
+                f"[{spec.name}] {variant} seed {seed}: {record['steps']} steps, {record['train_seconds']:.0f} s",
+                flush=True,
             )
-            print(f"[{spec.name}] {variant} seed {seed}: {summary.get('step')} steps, {seconds:.0f} s", flush=True)
 
     tick = time.perf_counter()
     scored = nus.score(
