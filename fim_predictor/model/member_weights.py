@@ -1,13 +1,14 @@
 """Member weighting: each mode re-weights the proposals of its cluster before the refinement's offsets.
 
-K-means returns each mode as the plain mean of its members. The members are trajectories decoded from GRTs,
-so the ``L`` of them cover the future far better than their ``K`` means (on the quickstart's held-out samples
-minFDE over all 32-64 proposals was 2.1 m against 3.3 m for the six means), and a mean of a fan of plans lies
-between them. A learned score per proposal, softmax-normalised within each cluster, lets a mode move toward the
-members its features make likely, anywhere in the hull of its cluster; with equal scores (the initialisation)
-it is exactly the K-means mean. The scores read the proposal features detached and learn from two signals: the
-refined-trajectory regression through the winning mode, and on every sample a cross-entropy on the proposal that
-follows the truth best (``loss.member_ce_weight``, :mod:`fim_predictor.losses.total`).
+K-means returns each mode as the plain mean of its members. The members are trajectories decoded from GRTs, so the
+``L`` of them cover the future far better than their ``K`` means (on the quickstart's held-out samples the best of
+all 64 proposals ended 2.0-2.5 m from the truth, the best of the six means 3.3-3.5 m;
+``benchmarks/refinement_gain.py``), and a mean of a fan of plans lies between them. A learned score per proposal,
+softmax-normalised within each cluster, lets a mode move toward the members its features make likely, anywhere in
+the hull of its cluster; with equal scores (the initialisation) it is exactly the K-means mean. The scores read the
+proposal features detached and learn from two signals: the refined-trajectory regression through the winning mode,
+and on every sample a cross-entropy on the proposal that follows the truth best (``loss.member_ce_weight``,
+:mod:`fim_predictor.losses.total`).
 """
 
 from __future__ import annotations
