@@ -398,20 +398,25 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, help="nuScenes ScenarioNet folder (default: shared data)")
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_nuscenes", help="output folder")
     p.add_argument("--config", type=Path, default=CONFIG, help="training config (default configs/bench_nuscenes.yaml)")
-    p.add_argument("--init-from", type=Path, default=PRETRAINED, help="checkpoint to fine-tune from")
     p.add_argument("--train-scenes", nargs="+", help=f"training scene ids (default {' '.join(DEFAULT_TRAIN)})")
     p.add_argument("--eval-scenes", nargs="+", help=f"evaluation scene ids (default {' '.join(DEFAULT_EVAL)})")
+    add_run_options(p)
+    p.add_argument("--epochs", type=int, help="training epochs (default: the config's)")
+    p.add_argument("--limit", type=int, help="score only the first N evaluation samples")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="more training config overrides")
+    p.add_argument("--quick", action="store_true", help="smoke run: 1 train / 1 eval scene, 2 steps, 1 seed")
+    return p
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """The training-run options this benchmark shares with ``benchmarks/accuracy_real.py``."""
+    p.add_argument("--init-from", type=Path, default=PRETRAINED, help="checkpoint to fine-tune from")
     p.add_argument("--seeds", nargs="+", type=int, help="training seeds (default 0 1 2; --quick: 0)")
     p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
-    p.add_argument("--epochs", type=int, help="training epochs (default: the config's)")
     p.add_argument("--max-steps", type=int, help="stop each run after this many steps")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--batch-size", type=int, default=32, help="evaluation batch size")
-    p.add_argument("--limit", type=int, help="score only the first N evaluation samples")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="more training config overrides")
     p.add_argument("--fresh", action="store_true", help="retrain runs even if a finished run of the config exists")
-    p.add_argument("--quick", action="store_true", help="smoke run: 1 train / 1 eval scene, 2 steps, 1 seed")
-    return p
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

@@ -708,16 +708,10 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--datasets", nargs="+", default=[",".join(DATASETS)], help=f"comma-separated (default {','.join(DATASETS)})"
     )
-    p.add_argument("--init-from", type=Path, default=nus.PRETRAINED, help="checkpoint to fine-tune from")
-    p.add_argument("--seeds", nargs="+", type=int, help="training seeds (default 0 1 2; --quick: 0)")
-    p.add_argument("--variants", nargs="+", choices=nus.VARIANTS, default=list(nus.VARIANTS))
+    nus.add_run_options(p)
     p.add_argument("--epochs", type=int, help="training epochs of every dataset (default: each dataset's own)")
-    p.add_argument("--max-steps", type=int, help="stop each run after this many steps")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    p.add_argument("--batch-size", type=int, default=32, help="evaluation batch size")
     p.add_argument("--limit", type=int, help="score only the first N evaluation samples of each dataset")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="more training config overrides (all)")
-    p.add_argument("--fresh", action="store_true", help="retrain runs even if a finished run of the config exists")
     p.add_argument(
         "--quick", action="store_true", help=f"smoke run: {QUICK_WINDOWS} windows per split, 2 steps, 1 seed"
     )
