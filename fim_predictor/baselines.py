@@ -41,7 +41,13 @@ from fim_predictor.data.labels import LaneGeometry, current_lane_branches
 if TYPE_CHECKING:
     from fim_predictor.data.dataset import Batch
 
-__all__ = ["DEFAULT_STEP_SECONDS", "constant_velocity", "lane_constant_velocity", "step_seconds"]
+__all__ = [
+    "DEFAULT_STEP_SECONDS",
+    "constant_velocity",
+    "lane_branch_paths",
+    "lane_constant_velocity",
+    "step_seconds",
+]
 
 DEFAULT_STEP_SECONDS = 0.1
 """Seconds per step for sources not listed in :data:`STEP_SECONDS` (10 Hz)."""
@@ -187,31 +193,74 @@ def lane_constant_velocity(
     if not bool((dt_t > 0).all()):
         raise ValueError(f"dt must be > 0 seconds, got {dt_t.tolist()}")
     cv_traj, cv_prob = constant_velocity(batch, num_modes=num_modes, dt=dt_t, spread=spread, min_speed=min_speed)
-    # The heading-spread modes that fill K after the lane branches (straight ahead, mode 0, is left out).
-    fill = cv_traj.double().cpu().numpy()[:, 1:]
+    paths, branch_count = lane_branch_paths(
+        batch, max_branches=num_modes, dt=dt_t, min_speed=min_speed, settle_seconds=settle_seconds, geometry=geometry
+    )  # [B, K, Tf, 2], [B]
+    # The heading-spread modes (straight ahead, mode 0, left out) fill K after the lane branches.
+    fill = torch.cat([cv_traj[:, 1:], cv_traj[:, :1]], dim=1)  # [B, K, Tf, 2]
+    slot = torch.arange(num_modes, device=paths.device)[None] - branch_count[:, None]  # [B, K] < 0: a branch
+    filled = fill.gather(1, slot.clamp(min=0)[..., None, None].expand_as(fill))  # [B, K, Tf, 2]
+    traj = torch.where((slot < 0)[..., None, None], paths, filled)  # [B, K, Tf, 2]
+    traj = torch.where((branch_count == 0)[:, None, None, None], cv_traj, traj)  # no lane: constant velocity
+    decay = 2.0 ** -torch.arange(num_modes, dtype=torch.float64, device=paths.device)  # [K]
+    prob = torch.where((branch_count > 0)[:, None], (decay / decay.sum()).float()[None], cv_prob)  # [B, K]
+    return traj.contiguous(), prob.contiguous()
+
+
+def lane_branch_paths(
+    batch: Batch,
+    *,
+    max_branches: int,
+    dt: float | Sequence[float] | torch.Tensor | None = None,
+    min_speed: float = 0.05,
+    settle_seconds: float = 2.0,
+    geometry: LaneGeometry | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The target's current speed along each branch of its current lane (the lane-following paths).
+
+    Args:
+        batch: The batch (agent 0 of each sample is the target).
+        max_branches: ``M``, the branches kept (straightest first, see
+            :func:`~fim_predictor.data.labels.current_lane_branches`).
+        dt: Seconds per step, as in :func:`lane_constant_velocity`.
+        min_speed: m/s below which the velocity features count as missing.
+        settle_seconds: Seconds over which the lateral offset from the lane centre decays to 0.
+        geometry: Lane matching tolerances (:class:`~fim_predictor.data.labels.LaneGeometry`).
+
+    Returns:
+        ``(paths [B, M, Tf, 2], count [B])`` float32 / long on the batch's device: ``count`` branches were
+        found; the slots past them repeat branch 0, and a sample without a matching lane (``count`` 0) holds its
+        straight constant-velocity extrapolation in every slot. No gradient.
+
+    Raises:
+        ValueError: If ``max_branches < 1``.
+    """
+    if max_branches < 1:
+        raise ValueError(f"max_branches must be >= 1, got {max_branches}")
+    dt_t = _resolve_dt(batch, dt)
+    cv = constant_velocity(batch, num_modes=1, dt=dt_t, min_speed=min_speed)[0]  # [B, 1, Tf, 2]
     device = batch.agent_features.device
     b, tf = batch.future.shape[:2]
     velocity = _velocity(batch, dt_t, min_speed).cpu().numpy()  # [B, 2] metres per step
     starts = batch.agent_features[:, 0, -1, :2].double().cpu().numpy()
+    headings = batch.agent_features[:, 0, -1, 2:4].double().cpu().numpy()
     lanes = batch.lane_features[..., :2].double().cpu().numpy()
-    counts = batch.lane_count.cpu().numpy()
-    out = cv_traj.double().cpu().numpy().copy()  # fallback: constant velocity
-    prob = cv_prob.double().cpu().numpy().copy()
+    lane_counts = batch.lane_count.cpu().numpy()
+    out = cv.double().cpu().numpy().repeat(max_branches, axis=1)  # [B, M, Tf, 2] fallback: constant velocity
+    count = np.zeros(b, dtype=np.int64)
     steps = np.arange(1, tf + 1, dtype=np.float64)
-    decay_weights = 2.0 ** -np.arange(num_modes, dtype=np.float64)
     for i in range(b):
         speed = float(np.linalg.norm(velocity[i]))
-        direction = velocity[i] if speed > 1e-9 else batch.agent_features[i, 0, -1, 2:4].double().cpu().numpy()
-        branches, offset = current_lane_branches(lanes[i, : int(counts[i])], starts[i], direction, geometry)
+        direction = velocity[i] if speed > 1e-9 else headings[i]
+        branches, offset = current_lane_branches(lanes[i, : int(lane_counts[i])], starts[i], direction, geometry)
         if not branches:
             continue
         seconds = steps * float(dt_t[i])
         lateral = offset * np.clip(1.0 - seconds / settle_seconds, 0.0, None)
-        paths = [_along(line, speed * steps, lateral) for line in branches[:num_modes]]
-        paths += list(fill[i][: num_modes - len(paths)])
-        out[i] = np.stack(paths[:num_modes])
-        prob[i] = decay_weights / decay_weights.sum()
-    return torch.from_numpy(out).float().to(device), torch.from_numpy(prob).float().to(device).contiguous()
+        paths = [_along(line, speed * steps, lateral) for line in branches[:max_branches]]
+        count[i] = len(paths)
+        out[i] = np.stack(paths + [paths[0]] * (max_branches - len(paths)))
+    return torch.from_numpy(out).float().to(device), torch.from_numpy(count).to(device)
 
 
 def _mode_angles(num_modes: int, spread: float) -> torch.Tensor:

@@ -76,7 +76,7 @@ def test_heading_spread_modes():
 
 # ---------------------------------------------------------------------- lane-following constant velocity
 from fim_env.scenes import AgentType, LaneSegment, Scene, SceneMap  # noqa: E402
-from fim_predictor.baselines import lane_constant_velocity  # noqa: E402
+from fim_predictor.baselines import lane_branch_paths, lane_constant_velocity  # noqa: E402
 
 LANE_CONFIG = dataclasses.replace(preset("highway"), max_agents=2, max_lanes=64, lane_radius=150.0)
 
@@ -130,6 +130,20 @@ def test_lane_cv_follows_a_curved_lane_where_cv_goes_straight():
     assert lane_fde < 0.3 and cv_fde > 10.0
     speeds = traj[0, 0].diff(dim=0).norm(dim=-1)
     assert torch.allclose(speeds, torch.full_like(speeds, 1.0), atol=0.02)  # 10 m/s at 10 Hz, along the lane
+
+
+def test_lane_branch_paths_are_the_lane_cv_modes_and_fall_back_to_cv():
+    batch = circle_batch()
+    paths, count = lane_branch_paths(batch, max_branches=3)
+    assert paths.shape == (1, 3, 30, 2) and count.tolist() == [1]
+    torch.testing.assert_close(paths[:, :1], lane_constant_velocity(batch)[0])
+    torch.testing.assert_close(paths[:, 1:], paths[:, :1].expand(-1, 2, -1, -1))  # the slots repeat branch 0
+    batch.lane_count[:] = 0
+    paths, count = lane_branch_paths(batch, max_branches=2)
+    assert count.tolist() == [0]
+    torch.testing.assert_close(paths, constant_velocity(batch)[0].expand(-1, 2, -1, -1))
+    with pytest.raises(ValueError, match="max_branches"):
+        lane_branch_paths(batch, max_branches=0)
 
 
 def test_lane_cv_lateral_offset_settles_on_the_centre():

@@ -14,9 +14,17 @@ from test_model_support import (  # noqa: F401 (one_torch_thread: autouse fixtur
     train_steps_stay_finite,
 )
 
-from fim_predictor.baselines import constant_velocity
+from fim_predictor.baselines import constant_velocity, lane_constant_velocity
 from fim_predictor.checkpoint import migrate_config_dict, model_config_from_dict, model_config_to_dict
-from fim_predictor.model.anchors import along_path, cv_anchor, grt_anchor, smooth_path, step_speed
+from fim_predictor.model.anchors import (
+    along_path,
+    cv_anchor,
+    grt_anchor,
+    lane_anchors,
+    nearest_paths,
+    smooth_path,
+    step_speed,
+)
 from fim_predictor.model.config import LossConfig, QIRLConfig
 from fim_predictor.model.fim import FiMModel
 
@@ -33,6 +41,9 @@ VARIANTS = {
     "grt-anchor-grt-query": dict(decoder=tiny_decoder(anchor="grt", grt_query=True)),
     "blend-anchor": dict(decoder=tiny_decoder(anchor="blend")),
     "blend-anchor-grt-query": dict(decoder=tiny_decoder(anchor="blend", grt_query=True)),
+    "lane-cv-anchor": dict(decoder=tiny_decoder(anchor="cv", lane_anchor=True)),
+    "lane-blend-anchor-grt-query": dict(decoder=tiny_decoder(anchor="blend", lane_anchor=True, grt_query=True)),
+    "lane-cv-anchor-vanilla": dict(reasoner="none", decoder=tiny_decoder(lane_anchor=True)),
     "vanilla-grt-query-ignored": dict(reasoner="none", decoder=tiny_decoder(grt_query=True)),
     "cv-anchor-vanilla": dict(reasoner="none"),
     "none-anchor": dict(decoder=tiny_decoder(anchor="none")),
@@ -204,6 +215,35 @@ def test_blend_anchor_starts_halfway_between_cv_and_the_grt_and_learns_the_mix()
     torch.testing.assert_close(model.anchors(batch, _Reasoned(out.grt_positions), paths), paths)
     with pytest.raises(ValueError, match="needs reasoner='qirl'"):
         tiny_config(reasoner="none", decoder=tiny_decoder(anchor="blend"))
+
+
+def test_nearest_paths_picks_the_candidate_closest_to_each_path() -> None:
+    t = torch.arange(1.0, 6.0)[:, None]  # [Tf, 1]
+    straight = torch.cat([t, 0 * t], -1)  # [Tf, 2]
+    left = torch.cat([t, 0.5 * t], -1)
+    right = torch.cat([t, -0.5 * t], -1)
+    candidates = torch.stack([straight, left, right])[None]  # [1, 3, Tf, 2]
+    paths = torch.stack([right + 0.1, straight - 0.2, left * 1.1, left * 0.0])[None]  # [1, 4, Tf, 2]
+    chosen = nearest_paths(candidates, paths)
+    expected = torch.stack([right, straight, left, straight])[None]
+    torch.testing.assert_close(chosen, expected)
+
+
+def test_lane_anchor_follows_the_lane_and_the_grt_picks_the_branch() -> None:
+    torch.manual_seed(0)
+    lane = tiny_config(decoder=tiny_decoder(anchor="blend", lane_anchor=True))
+    model = FiMModel(lane)
+    batch = tiny_batch(lane, scenes=2, targets=1, speed=6.0)
+    branches = lane_anchors(batch)  # [B, M, Tf, 2]
+    torch.testing.assert_close(branches[:, :1], lane_constant_velocity(batch)[0])
+    out = model(batch, generator=torch.Generator().manual_seed(0))
+    paths = grt_anchor(out.grt_positions, step_speed(batch), future_steps=8)  # [B, L, Tf, 2]
+    base = nearest_paths(branches, paths)  # [B, L, Tf, 2]
+    torch.testing.assert_close(model.anchors(batch, _Reasoned(out.grt_positions), paths), 0.5 * (base + paths))
+    cv = FiMModel(tiny_config(decoder=tiny_decoder(anchor="cv", lane_anchor=True)))
+    torch.testing.assert_close(cv.anchors(batch, None), branches[:, :1])
+    with pytest.raises(ValueError, match="lane_anchor needs anchor"):
+        tiny_decoder(anchor="grt", lane_anchor=True)
 
 
 class _Reasoned:

@@ -14,6 +14,14 @@ ends on the GRT's last cell; the decoder regresses the residual. Proposals are t
 GRTs, which the MaxEnt policy keeps diverse.
 
 ``"cv"`` (:func:`cv_anchor`): the target's straight constant-velocity extrapolation, one anchor for all proposals.
+
+Lane-following base (``decoder.lane_anchor``, :func:`lane_anchors`): the constant-velocity part of ``"cv"`` and
+``"blend"`` keeps the target's current speed along its current lane instead of a straight line (the paths of
+:func:`fim_predictor.baselines.lane_branch_paths`, i.e. the lane-following baseline's, straight where no lane
+matches). A lane forks (roundabout exits, an intersection's turns), so there are up to :data:`LANE_BRANCHES`
+branch paths; with GRTs each proposal takes the branch nearest its own GRT path (:func:`nearest_paths`, mean
+distance over the future steps), so the plan picks the branch and the lane gives its geometry; without GRTs every
+proposal takes the straightest branch.
 """
 
 from __future__ import annotations
@@ -32,6 +40,36 @@ def cv_anchor(batch: Batch) -> torch.Tensor:
 
     with torch.no_grad():
         return constant_velocity(batch, num_modes=1)[0][:, 0]  # [B, Tf, 2]
+
+
+LANE_BRANCHES = 6
+"""Lane branches a lane-following anchor chooses among (``decoder.lane_anchor``)."""
+
+
+def lane_anchors(batch: Batch, *, branches: int = LANE_BRANCHES) -> torch.Tensor:
+    """``[B, M, Tf, 2]`` the target's current speed along each branch of its current lane (no gradient).
+
+    ``M = branches``; slots past a sample's branches repeat its first, and a sample without a matching lane has
+    its straight constant-velocity extrapolation in every slot (:func:`~fim_predictor.baselines.lane_branch_paths`).
+    """
+    from fim_predictor.baselines import lane_branch_paths
+
+    with torch.no_grad():
+        return lane_branch_paths(batch, max_branches=branches)[0]  # [B, M, Tf, 2]
+
+
+def nearest_paths(candidates: torch.Tensor, paths: torch.Tensor) -> torch.Tensor:
+    """``[B, L, Tf, 2]`` for each path, the candidate nearest to it (mean point distance over the steps).
+
+    Args:
+        candidates: ``[B, M, Tf, 2]``.
+        paths: ``[B, L, Tf, 2]``.
+    """
+    with torch.no_grad():
+        gap = torch.linalg.vector_norm(paths[:, :, None] - candidates[:, None].to(paths.dtype), dim=-1)  # [B, L, M, Tf]
+        choice = gap.mean(-1).argmin(-1)  # [B, L]
+        index = choice[..., None, None].expand(-1, -1, *candidates.shape[2:])  # [B, L, Tf, 2]
+        return candidates.gather(1, index).to(paths.dtype)  # [B, L, Tf, 2]
 
 
 def step_speed(batch: Batch) -> torch.Tensor:

@@ -222,6 +222,9 @@ class DecoderConfig:
             (starting at 0, halfway): proposals start as diverse as half their GRTs, never all on one line, and
             training moves the mix toward the GRTs as far as they help (needs QIRL). A config of a version before
             this option with ``cv_anchor: true`` reads as ``"cv"``, else ``"none"``.
+        lane_anchor: The constant-velocity part of the ``"cv"`` and ``"blend"`` anchors follows the target's current
+            lane (its branches; with GRTs each proposal takes the branch nearest its GRT path) instead of a straight
+            line (:func:`~fim_predictor.model.anchors.lane_anchors`); off in checkpoints made before it.
         token_stride: Future steps per trajectory query token of the refinement and the mode decoder (``r``): the
             (Bi-)Mamba and the refinement's cross-attention run over ``Tf / r`` tokens, each embedding and
             regressing ``r`` consecutive steps. 1 = one token per step (the paper's ``Q_T`` in ``R^{K x Tf x C}``);
@@ -251,6 +254,7 @@ class DecoderConfig:
     proposal_context_attention: bool = True
     kmeans_iterations: int = 10
     anchor: Anchor = "cv"
+    lane_anchor: bool = False
     query_inputs: bool = True
     grt_query: bool = False
     token_stride: int = 1
@@ -273,6 +277,8 @@ class DecoderConfig:
             raise ValueError(f"token_stride must be >= 1, got {self.token_stride}")
         if self.anchor not in ("none", "cv", "grt", "blend"):
             raise ValueError(f"anchor must be 'none', 'cv', 'grt' or 'blend', got {self.anchor!r}")
+        if self.lane_anchor and self.anchor not in ("cv", "blend"):
+            raise ValueError(f"lane_anchor needs anchor 'cv' or 'blend' (its straight part), got {self.anchor!r}")
 
 
 @dataclass

@@ -16,7 +16,7 @@ from torch.profiler import record_function
 
 from fim_predictor.losses.total import FiMLoss, fim_loss
 from fim_predictor.model.agent_encoder import AgentEncoder
-from fim_predictor.model.anchors import cv_anchor, grt_anchor, step_speed
+from fim_predictor.model.anchors import cv_anchor, grt_anchor, lane_anchors, nearest_paths, step_speed
 from fim_predictor.model.clustering import kmeans
 from fim_predictor.model.config import FiMConfig
 from fim_predictor.model.context_encoder import Context, ContextEncoder, agent_poses, lane_poses
@@ -192,12 +192,23 @@ class FiMModel(nn.Module):
         if kind == "none":
             return None
         if kind == "cv":
-            return cv_anchor(batch)[:, None]  # [B, 1, Tf, 2]
+            return self.cv_paths(batch, None)  # [B, 1, Tf, 2]
         grt = self.grt_paths(batch, reasoning) if paths is None else paths  # [B, L, Tf, 2]
         if kind == "grt":
             return grt
-        cv = cv_anchor(batch)[:, None].to(grt.dtype)  # [B, 1, Tf, 2]
+        cv = self.cv_paths(batch, grt).to(grt.dtype)  # [B, 1 or L, Tf, 2]
         return cv + torch.sigmoid(self.anchor_mix) * (grt - cv)  # [B, L, Tf, 2]
+
+    def cv_paths(self, batch: Batch, grt: torch.Tensor | None) -> torch.Tensor:
+        """The constant-speed part of the ``"cv"`` and ``"blend"`` anchors (no gradient).
+
+        Straight: ``[B, 1, Tf, 2]``. With ``decoder.lane_anchor``: along the lane, ``[B, 1, Tf, 2]`` (the
+        straightest branch) without GRTs, ``[B, L, Tf, 2]`` (the branch nearest each GRT path) with them.
+        """
+        if not self.config.decoder.lane_anchor:
+            return cv_anchor(batch)[:, None]  # [B, 1, Tf, 2]
+        lanes = lane_anchors(batch)  # [B, M, Tf, 2]
+        return lanes[:, :1] if grt is None else nearest_paths(lanes, grt)  # [B, 1 or L, Tf, 2]
 
     def grt_paths(self, batch: Batch, reasoning: Reasoning | None) -> torch.Tensor:
         """``[B, L, Tf, 2]`` each GRT driven from the target's current speed to its last cell (no gradient)."""
