@@ -29,8 +29,10 @@ model:
   # step's cost; benchmarks/train_speed.py); mamba_state 8 halves the scan's state. Proposals are residuals of a
   # learned mix of the constant-velocity extrapolation and their own GRT driven at the current speed (anchor: blend;
   # with the default cv anchor the modes of some seeds sat on one line for 5 epochs), and each query embeds its GRT's
-  # path (grt_query). Drop these for the paper's full size.
-  decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3, anchor: blend, grt_query: true}
+  # path (grt_query). The constant-velocity part of that mix follows the target's lane, each proposal on the lane
+  # branch nearest its GRT (lane_anchor; a straight line where no lane matches). Drop these for the paper's full size.
+  decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3, anchor: blend, grt_query: true,
+            lane_anchor: true}
 data:
   source: highway
   sample: {max_agents: 16, max_lanes: 48}

@@ -45,17 +45,25 @@ def cv_anchor(batch: Batch) -> torch.Tensor:
 LANE_BRANCHES = 6
 """Lane branches a lane-following anchor chooses among (``decoder.lane_anchor``)."""
 
+LANE_REACH_MARGIN = 20.0
+"""Metres a lane anchor's chains reach past the distance driven at the current speed."""
+
 
 def lane_anchors(batch: Batch, *, branches: int = LANE_BRANCHES) -> torch.Tensor:
     """``[B, M, Tf, 2]`` the target's current speed along each branch of its current lane (no gradient).
 
     ``M = branches``; slots past a sample's branches repeat its first, and a sample without a matching lane has
     its straight constant-velocity extrapolation in every slot (:func:`~fim_predictor.baselines.lane_branch_paths`).
+    Lane chains are followed only as far as the fastest target of the batch drives in ``Tf`` steps plus
+    :data:`LANE_REACH_MARGIN` (the lane-following baseline follows them 250 m), which is most of the cost.
     """
     from fim_predictor.baselines import lane_branch_paths
+    from fim_predictor.data.labels import LaneGeometry
 
     with torch.no_grad():
-        return lane_branch_paths(batch, max_branches=branches)[0]  # [B, M, Tf, 2]
+        drive = float(step_speed(batch).max()) * batch.future.shape[1] if len(batch.future) else 0.0
+        reach = min(LaneGeometry.max_length, drive + LANE_REACH_MARGIN)
+        return lane_branch_paths(batch, max_branches=branches, geometry=LaneGeometry(max_length=reach))[0]
 
 
 def nearest_paths(candidates: torch.Tensor, paths: torch.Tensor) -> torch.Tensor:
