@@ -74,8 +74,9 @@ SINGLE_MODE_MR = "MR_1"
 
 # ---------------------------------------------------------------------- variants (the paper's ablation tables)
 # Overrides on the benchmark's base model (configs/highway.yaml: hidden 64, QIRL, OGM, refinement, Bi-Mamba x2 with
-# token_stride 3, mode self-attention, the blend anchor of constant velocity and each GRT). The reasoners without
-# GRTs (Vanilla, C.A.) take the constant-velocity anchor, the rest of their model unchanged. The full model is the
+# token_stride 3, mode self-attention, the blend anchor of each GRT and the lane branch nearest it). The reasoners
+# without GRTs (Vanilla, C.A.) take the "cv" anchor, which with the base model's lane_anchor is constant speed along
+# the straightest branch of the current lane; the rest of their model is unchanged. The full model is the
 # same in every table, so its runs are shared. Corpora built before the 32 x 20 grid of 4 m (issue 13) must be
 # rebuilt for it.
 FULL: dict[str, Any] = {}

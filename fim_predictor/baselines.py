@@ -29,8 +29,10 @@ gives several), then the constant-velocity heading-spread modes; probabilities h
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import math
-from collections.abc import Sequence
+from collections.abc import MutableMapping, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -215,6 +217,8 @@ def lane_branch_paths(
     min_speed: float = 0.05,
     settle_seconds: float = 2.0,
     geometry: LaneGeometry | None = None,
+    reach_margin: float | None = None,
+    cache: MutableMapping[bytes, tuple[np.ndarray, int]] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The target's current speed along each branch of its current lane (the lane-following paths).
 
@@ -226,6 +230,12 @@ def lane_branch_paths(
         min_speed: m/s below which the velocity features count as missing.
         settle_seconds: Seconds over which the lateral offset from the lane centre decays to 0.
         geometry: Lane matching tolerances (:class:`~fim_predictor.data.labels.LaneGeometry`).
+        reach_margin: If set, each sample's lane chains stop this many metres past the distance it drives in
+            ``Tf`` steps at its current speed (at most ``geometry.max_length``), instead of at
+            ``geometry.max_length``: following the chains is most of the cost.
+        cache: A mapping that keeps each sample's result under a digest of everything it depends on (its lane
+            pieces, state, ``dt``, ``Tf`` and the arguments), so a sample seen again (the next epoch) costs a
+            lookup. The results are the same with and without it.
 
     Returns:
         ``(paths [B, M, Tf, 2], count [B])`` float32 / long on the batch's device: ``count`` branches were
@@ -237,6 +247,7 @@ def lane_branch_paths(
     """
     if max_branches < 1:
         raise ValueError(f"max_branches must be >= 1, got {max_branches}")
+    geo = geometry or LaneGeometry()
     dt_t = _resolve_dt(batch, dt)
     cv = constant_velocity(batch, num_modes=1, dt=dt_t, min_speed=min_speed)[0]  # [B, 1, Tf, 2]
     device = batch.agent_features.device
@@ -246,20 +257,36 @@ def lane_branch_paths(
     headings = batch.agent_features[:, 0, -1, 2:4].double().cpu().numpy()
     lanes = batch.lane_features[..., :2].double().cpu().numpy()
     lane_counts = batch.lane_count.cpu().numpy()
+    step_dt = dt_t.cpu().numpy()
     out = cv.double().cpu().numpy().repeat(max_branches, axis=1)  # [B, M, Tf, 2] fallback: constant velocity
     count = np.zeros(b, dtype=np.int64)
     steps = np.arange(1, tf + 1, dtype=np.float64)
+    settings = repr((max_branches, settle_seconds, reach_margin, geo, tf)).encode()
     for i in range(b):
+        pieces = lanes[i, : int(lane_counts[i])]
+        key = None
+        if cache is not None:
+            parts = (pieces, starts[i], velocity[i], headings[i], step_dt[i : i + 1])
+            key = hashlib.blake2b(b"".join(np.ascontiguousarray(x).tobytes() for x in parts) + settings).digest()
+            hit = cache.get(key)
+            if hit is not None:
+                if hit[1]:
+                    out[i], count[i] = hit
+                continue
         speed = float(np.linalg.norm(velocity[i]))
         direction = velocity[i] if speed > 1e-9 else headings[i]
-        branches, offset = current_lane_branches(lanes[i, : int(lane_counts[i])], starts[i], direction, geometry)
-        if not branches:
-            continue
-        seconds = steps * float(dt_t[i])
-        lateral = offset * np.clip(1.0 - seconds / settle_seconds, 0.0, None)
-        paths = [_along(line, speed * steps, lateral) for line in branches[:max_branches]]
-        count[i] = len(paths)
-        out[i] = np.stack(paths + [paths[0]] * (max_branches - len(paths)))
+        geo_i = geo
+        if reach_margin is not None:
+            geo_i = dataclasses.replace(geo, max_length=min(geo.max_length, speed * tf + reach_margin))
+        branches, offset = current_lane_branches(pieces, starts[i], direction, geo_i)
+        if branches:
+            seconds = steps * float(step_dt[i])
+            lateral = offset * np.clip(1.0 - seconds / settle_seconds, 0.0, None)
+            paths = [_along(line, speed * steps, lateral) for line in branches[:max_branches]]
+            count[i] = len(paths)
+            out[i] = np.stack(paths + [paths[0]] * (max_branches - len(paths)))
+        if key is not None:
+            cache[key] = (out[i].copy(), int(count[i]))
     return torch.from_numpy(out).float().to(device), torch.from_numpy(count).to(device)
 
 

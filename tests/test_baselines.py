@@ -146,6 +146,24 @@ def test_lane_branch_paths_are_the_lane_cv_modes_and_fall_back_to_cv():
         lane_branch_paths(batch, max_branches=0)
 
 
+def test_lane_branch_paths_cache_and_reach_keep_the_values():
+    from fim_predictor.model.anchors import LruCache
+
+    batch = circle_batch()
+    plain, count = lane_branch_paths(batch, max_branches=3)
+    cache = LruCache(4)
+    for _ in range(2):  # a miss, then a hit
+        cached, cached_count = lane_branch_paths(batch, max_branches=3, cache=cache)
+        assert torch.equal(cached, plain) and torch.equal(cached_count, count) and len(cache) == 1
+    near, _ = lane_branch_paths(batch, max_branches=3, reach_margin=20.0)  # 30 m driven + 20 m of chain suffice
+    torch.testing.assert_close(near, plain)
+    lane_branch_paths(batch, max_branches=2, cache=cache)  # other arguments, another entry
+    assert len(cache) == 2
+    for key in range(5):
+        cache[key] = (np.zeros(1), 0)
+    assert len(cache) == 4 and 0 not in cache and 4 in cache
+
+
 def test_lane_cv_lateral_offset_settles_on_the_centre():
     batch = circle_batch(offset=1.0)  # the agent drives 1 m outside the lane centre
     traj, _ = lane_constant_velocity(batch, settle_seconds=1.0)

@@ -26,7 +26,8 @@ proposal takes the straightest branch.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections import OrderedDict
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -49,21 +50,45 @@ LANE_REACH_MARGIN = 20.0
 """Metres a lane anchor's chains reach past the distance driven at the current speed."""
 
 
+class LruCache(OrderedDict):
+    """A mapping that keeps at most ``maxsize`` entries, dropping the least recently used."""
+
+    def __init__(self, maxsize: int) -> None:
+        super().__init__()
+        self.maxsize = maxsize
+
+    def get(self, key: Any, default: Any = None) -> Any:
+        """The value of ``key`` (now the most recently used), or ``default``."""
+        if key not in self:
+            return default
+        self.move_to_end(key)
+        return self[key]
+
+    def __setitem__(self, key: Any, value: Any) -> None:
+        super().__setitem__(key, value)
+        self.move_to_end(key)
+        while len(self) > self.maxsize:
+            self.popitem(last=False)
+
+
+LANE_CACHE = LruCache(32768)
+"""Each sample's lane anchor paths by digest (:func:`lane_anchors`): about 3 KB an entry at 3 s (30 steps)."""
+
+
 def lane_anchors(batch: Batch, *, branches: int = LANE_BRANCHES) -> torch.Tensor:
     """``[B, M, Tf, 2]`` the target's current speed along each branch of its current lane (no gradient).
 
     ``M = branches``; slots past a sample's branches repeat its first, and a sample without a matching lane has
     its straight constant-velocity extrapolation in every slot (:func:`~fim_predictor.baselines.lane_branch_paths`).
-    Lane chains are followed only as far as the fastest target of the batch drives in ``Tf`` steps plus
-    :data:`LANE_REACH_MARGIN` (the lane-following baseline follows them 250 m), which is most of the cost.
+    A target's lane chains are followed only :data:`LANE_REACH_MARGIN` past the distance it drives in ``Tf`` steps
+    (the lane-following baseline follows them 250 m), and each sample's paths are kept in :data:`LANE_CACHE`, so
+    later epochs look them up (the same values).
     """
     from fim_predictor.baselines import lane_branch_paths
-    from fim_predictor.data.labels import LaneGeometry
 
     with torch.no_grad():
-        drive = float(step_speed(batch).max()) * batch.future.shape[1] if len(batch.future) else 0.0
-        reach = min(LaneGeometry.max_length, drive + LANE_REACH_MARGIN)
-        return lane_branch_paths(batch, max_branches=branches, geometry=LaneGeometry(max_length=reach))[0]
+        paths, _ = lane_branch_paths(batch, max_branches=branches, reach_margin=LANE_REACH_MARGIN, cache=LANE_CACHE)
+        return paths  # [B, M, Tf, 2]
 
 
 def nearest_paths(candidates: torch.Tensor, paths: torch.Tensor) -> torch.Tensor:
