@@ -15,10 +15,17 @@ One command runs every stage (each resumable; finished work is reused):
 4. ``tables``: ``<out>/results.json`` and ``<out>/results.md``: the paper's tables, each row mean ± std over the
    seeds (sample std, n - 1), with the baselines and the target checks.
 
+Apart, ``--stage checkpoint --checkpoint CKPT`` scores one trained checkpoint on the recipe's test split beside the
+baselines, per group (``<out>/checkpoint.json``); with ``configs/bench_highway_unseen.yaml`` (a test split of
+highway-env types the corpus does not contain) it checks how a model generalises.
+
     .venv/bin/python benchmarks/accuracy_highway.py --future 3s                       # everything, full budget
     .venv/bin/python benchmarks/accuracy_highway.py --future 3s --stage build --splits test val
     .venv/bin/python benchmarks/accuracy_highway.py --future 3s --stage train --tables reasoning \\
         --seeds 0 1 2 --epochs 4 --max-train-samples 4000 --parallel 2 --threads 1
+    .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_unseen.yaml --stage build \
+        --splits test && .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_unseen.yaml \
+        --stage checkpoint --checkpoint fim_predictor/assets/fim_highway.pt
 
 Training subsets are the split's leading shards, whole (a "view" folder whose index lists them and whose ``shards``
 links to the split's), so the trainer reads them like any built split; the builder interleaves the scenario mix,
@@ -594,7 +601,10 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--future", choices=sorted(RECIPES), default="3s", help="which recipe (3 s or 6 s future)")
     p.add_argument("--recipe", help="a recipe YAML instead of --future's")
     p.add_argument("--out", help="output folder (default: the recipe's)")
-    p.add_argument("--stage", choices=("all", "build", "baselines", "train", "tables", "one"), default="all")
+    p.add_argument(
+        "--stage", choices=("all", "build", "baselines", "train", "tables", "one", "checkpoint"), default="all"
+    )
+    p.add_argument("--checkpoint", help="--stage checkpoint: a trained checkpoint to score beside the baselines")
     p.add_argument("--splits", nargs="*", choices=SPLITS, default=list(SPLITS), help="splits to build")
     p.add_argument("--workers", type=int, default=2, help="builder processes")
     p.add_argument("--build-limit", type=int, help="build only the first N episodes of each split (smoke runs)")
@@ -639,6 +649,50 @@ def _budget(args: argparse.Namespace) -> Budget:
     )
 
 
+def score_checkpoint(recipe: Recipe, checkpoint: str, limit: int | None, argv: list[str] | None) -> str:
+    """Score a trained checkpoint on the recipe's test split beside the baselines, group by group.
+
+    Writes ``<out>/checkpoint.json`` (the metrics of the model and of every baseline per group) and returns a
+    markdown table of brier-minFDE_6 / minFDE_6 / MR_6 per group for the model, constant velocity and the 6-mode
+    lane heuristic. How the shipped checkpoint is checked on the scenario types of the benchmark corpus and on
+    types it never saw (``configs/bench_highway_unseen.yaml``).
+    """
+    from fim_predictor.inference import load_predictor
+
+    model, path = load_predictor(checkpoint, "cpu")
+    test = ShardDataset(split_dir(recipe, "test"))
+    start = time.perf_counter()
+    metrics = evaluate_grouped({"FiM": model_predictor(model), **BASELINES}, test, limit=limit)
+    _write_json(
+        recipe.out / "checkpoint.json",
+        {
+            "checkpoint": str(path),
+            "recipe": str(recipe.path),
+            "samples": len(test) if limit is None else min(len(test), limit),
+            "seconds": time.perf_counter() - start,
+            "date": datetime.now(UTC).isoformat(),
+            "machine": machine_line(),
+            "command": command_line(__file__, argv),
+            "metrics": metrics,
+        },
+    )
+    names = ("FiM", "constant velocity", "lane constant velocity, 6 modes")
+    lines = [
+        f"Checkpoint {path} on {recipe.name} test samples (brier-minFDE_6 / minFDE_6 / MR_6):",
+        "",
+        "| group | samples | " + " | ".join(names) + " | FiM / lane-CV-6 |",
+        "|---|---:|" + "---:|" * (len(names) + 1),
+    ]
+    for group, m in metrics["FiM"].items():
+        cells = []
+        for name in names:
+            g = metrics[name][group]
+            cells.append(f"{g['brier-minFDE_6']:.3f} / {g['minFDE_6']:.3f} / {g['MR_6']:.3f}")
+        ratio = m["brier-minFDE_6"] / metrics[names[2]][group]["brier-minFDE_6"]
+        lines.append(f"| {group} | {m['count']} | " + " | ".join(cells) + f" | {ratio:.2f} |")
+    return "\n".join(lines)
+
+
 def _passthrough(args: argparse.Namespace) -> list[str]:
     """The arguments a child run needs to see the same recipe and budget."""
     out = ["--future", args.future, "--epochs", str(args.epochs), "--batch-size", str(args.batch_size)]
@@ -675,6 +729,13 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         record = run_one(recipe, args.variant, args.seed, budget)
         print(json.dumps({k: v for k, v in record.items() if k != "test"} | {"all": record["test"]["all"]}, indent=1))
+        return 0
+    if "checkpoint" in stages:
+        if not args.checkpoint:
+            print("error: --stage checkpoint needs --checkpoint", file=sys.stderr)
+            return 2
+        text = score_checkpoint(recipe, args.checkpoint, budget.max_test_samples, argv)
+        print(text)
         return 0
     log_path = recipe.out / "timings.json"
     timings = json.loads(log_path.read_text()) if log_path.exists() else {}

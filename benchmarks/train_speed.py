@@ -11,6 +11,11 @@ reports samples/s per configuration and the median of the per-round ratios, the 
     .venv/bin/python benchmarks/train_speed.py                                  # ~4 min on 2 cores
     .venv/bin/python benchmarks/train_speed.py --rounds 2 --steps 1 --scenes 16  # smoke run
     .venv/bin/python benchmarks/train_speed.py --set model.decoder.token_stride=1  # a variant of 'now'
+    .venv/bin/python benchmarks/train_speed.py --cold-cache                     # first-epoch cost, see below
+
+The steps cycle over the same few batches, so from the second step on every sample's lane anchor paths come from
+``fim_predictor.model.anchors.LANE_CACHE``, as in every training epoch after the first. ``--cold-cache`` empties
+that cache before each step of ``now``, which is what the first epoch costs.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ BEFORE_COMMIT = "eb55ba3"  # main on 2026-12-16, before issue 13
 
 
 # ------------------------------------------------------------------------------------------------- the worker
-def worker(root: Path, scenes: int, overrides: list[str]) -> None:
+def worker(root: Path, scenes: int, overrides: list[str], cold_cache: bool = False) -> None:
     """Build the model of ``root``'s quickstart config and answer ``run N`` lines with ``samples_per_s``."""
     import dataclasses
 
@@ -68,8 +73,14 @@ def worker(root: Path, scenes: int, overrides: list[str]) -> None:
     clip = float(config["optim"]["grad_clip"])
     count = 0
 
+    from fim_predictor.model import anchors
+
+    lane_cache = getattr(anchors, "LANE_CACHE", None)  # None in code before the lane anchors
+
     def step() -> None:
         nonlocal count
+        if cold_cache and lane_cache is not None:
+            lane_cache.clear()
         batch = batches[count % len(batches)]
         opt.zero_grad(set_to_none=True)
         out = model(batch, generator=torch.Generator().manual_seed(count))
@@ -106,7 +117,9 @@ def export_revision(revision: str, folder: Path) -> Path:
     return folder / "tree"
 
 
-def start(code: Path, scenes: int, overrides: list[str], threads: int | None) -> tuple[subprocess.Popen, dict]:
+def start(
+    code: Path, scenes: int, overrides: list[str], threads: int | None, cold_cache: bool = False
+) -> tuple[subprocess.Popen, dict]:
     """A worker process running ``code``'s packages; returns it and its info line."""
     env = dict(os.environ, PYTHONPATH=str(code))
     if threads:
@@ -114,6 +127,8 @@ def start(code: Path, scenes: int, overrides: list[str], threads: int | None) ->
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(code), "--scenes", str(scenes)]
     if overrides:
         cmd += ["--set", *overrides]
+    if cold_cache:
+        cmd.append("--cold-cache")
     proc = subprocess.Popen(cmd, cwd=code, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     line = proc.stdout.readline()
     if not line:
@@ -138,16 +153,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch threads of each worker (default: torch's)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides of the 'now' config")
     ap.add_argument("--out", type=Path, default=None, help="write the JSON figures here")
+    ap.add_argument("--cold-cache", action="store_true", help="empty the lane anchor cache before each step of 'now'")
     ap.add_argument("--worker", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker is not None:
-        worker(args.worker, args.scenes, args.set)
+        worker(args.worker, args.scenes, args.set, args.cold_cache)
         return 0
     with tempfile.TemporaryDirectory() as tmp:
         before_code = export_revision(args.before, Path(tmp))
         workers = {
             "before": start(before_code, args.scenes, [], args.threads),
-            "now": start(ROOT, args.scenes, args.set, args.threads),
+            "now": start(ROOT, args.scenes, args.set, args.threads, args.cold_cache),
         }
         rates: dict[str, list[float]] = {name: [] for name in workers}
         ratios = []
@@ -164,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine_info(git=True),
         "before": args.before,
         "now_overrides": args.set,
+        "cold_cache": args.cold_cache,
         "rounds": args.rounds,
         "steps_per_round": args.steps,
         "workers": {name: info for name, (_, info) in workers.items()},

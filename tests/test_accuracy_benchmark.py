@@ -142,3 +142,18 @@ def test_one_training_run_and_its_test_record(corpus):
     runs = bench.collect(recipe, ["vanilla", "full"], [0, 1])
     assert len(runs["vanilla"]) == 1 and runs["full"] == []
     assert torch.get_num_threads() == 1
+
+
+def test_score_checkpoint_puts_a_trained_model_beside_the_baselines(corpus):
+    recipe, _ = corpus
+    budget = bench.Budget(epochs=1, max_train_samples=8, max_val_samples=4, max_test_samples=6, batch_size=4)
+    bench.run_one(recipe, "vanilla", 0, budget)  # reused when the test above made it
+    checkpoint = bench.run_dir(recipe, "vanilla", 0) / "best.pt"
+    text = bench.score_checkpoint(recipe, str(checkpoint), 6, ["--stage", "checkpoint"])
+    stored = json.loads((recipe.out / "checkpoint.json").read_text())
+    assert stored["samples"] == 6 and set(stored["metrics"]) == {"FiM", *bench.BASELINES}
+    fim = stored["metrics"]["FiM"]["all"]
+    assert fim["count"] == 6 and np.isfinite(fim["brier-minFDE_6"])
+    lane = stored["metrics"]["lane constant velocity, 6 modes"]["all"]["brier-minFDE_6"]
+    assert "| all | 6 |" in text and f"{fim['brier-minFDE_6'] / lane:.2f} |" in text
+    assert bench.main(["--recipe", str(recipe.path), "--out", str(recipe.out), "--stage", "checkpoint"]) == 2
