@@ -211,6 +211,11 @@ class DecoderConfig:
         proposal_context_attention: Proposal queries also cross-attend to the context tokens (always on for
             ``reasoner="none"``, where it is their only input).
         kmeans_iterations: Lloyd iterations of the clustering (fixed, deterministic).
+        clustering: How the ``L`` proposals become ``K`` modes: ``"kmeans"`` (the paper; the default) or ``"nms"``
+            (:func:`~fim_predictor.model.clustering.nms_clusters`: seeds picked by endpoint density with
+            suppression within ``nms_radius``, so a dominant future keeps one mode with most of the proposals
+            instead of being split into near-duplicates).
+        nms_radius: Metres between proposal endpoints within which an ``"nms"`` seed suppresses a proposal.
         anchor: What each proposal is regressed as an offset from (:mod:`fim_predictor.model.anchors`):
             ``"grt"`` its own GRT, driven at the target's current speed with one constant acceleration that ends on
             the GRT's last cell (each proposal follows its own plan, so proposals are as diverse as the GRTs);
@@ -253,6 +258,8 @@ class DecoderConfig:
     member_weights: bool = False
     proposal_context_attention: bool = True
     kmeans_iterations: int = 10
+    clustering: str = "kmeans"
+    nms_radius: float = 2.0
     anchor: Anchor = "cv"
     lane_anchor: bool = False
     query_inputs: bool = True
@@ -273,6 +280,10 @@ class DecoderConfig:
             raise ValueError(f"output_scale must be > 0, got {self.output_scale}")
         if self.kmeans_iterations < 0 or self.refine_layers < 0:
             raise ValueError("kmeans_iterations and refine_layers must be >= 0")
+        if self.clustering not in ("kmeans", "nms"):
+            raise ValueError(f"clustering must be 'kmeans' or 'nms', got {self.clustering!r}")
+        if not self.nms_radius > 0:
+            raise ValueError(f"nms_radius must be > 0, got {self.nms_radius}")
         if self.token_stride < 1:
             raise ValueError(f"token_stride must be >= 1, got {self.token_stride}")
         if self.anchor not in ("none", "cv", "grt", "blend"):

@@ -17,7 +17,7 @@ from torch.profiler import record_function
 from fim_predictor.losses.total import FiMLoss, fim_loss
 from fim_predictor.model.agent_encoder import AgentEncoder
 from fim_predictor.model.anchors import cv_anchor, grt_anchor, lane_anchors, nearest_paths, step_speed
-from fim_predictor.model.clustering import kmeans
+from fim_predictor.model.clustering import kmeans, nms_clusters
 from fim_predictor.model.config import FiMConfig
 from fim_predictor.model.context_encoder import Context, ContextEncoder, agent_poses, lane_poses
 from fim_predictor.model.contract import check_compatible
@@ -270,9 +270,11 @@ class FiMModel(nn.Module):
             if anchor is not None:  # the proposals are offsets from their anchors (decoder.anchor)
                 all_props = all_props + anchor.to(all_props.dtype)  # [B, L, Tf, 2]
             b, n, tf, _ = all_props.shape
-            clusters = kmeans(
-                all_props.reshape(b, n, tf * 2), cfg.decoder.num_modes, iterations=cfg.decoder.kmeans_iterations
-            )
+            flat = all_props.reshape(b, n, tf * 2)  # [B, L, 2 Tf]
+            if cfg.decoder.clustering == "nms":
+                clusters = nms_clusters(flat, cfg.decoder.num_modes, radius=cfg.decoder.nms_radius)
+            else:
+                clusters = kmeans(flat, cfg.decoder.num_modes, iterations=cfg.decoder.kmeans_iterations)
             k = cfg.decoder.num_modes
             centres = clusters.means.view(b, k, tf, 2)  # [B, K, Tf, 2]
             features = clusters.average(proposals.features)  # [B, K, C]
