@@ -73,9 +73,11 @@ def worker(root: Path, scenes: int, overrides: list[str], cold_cache: bool = Fal
     clip = float(config["optim"]["grad_clip"])
     count = 0
 
-    from fim_predictor.model import anchors
-
-    lane_cache = getattr(anchors, "LANE_CACHE", None)  # None in code before the lane anchors
+    try:
+        from fim_predictor.model import anchors
+    except ImportError:  # code before the lane anchors
+        anchors = None
+    lane_cache = getattr(anchors, "LANE_CACHE", None)
 
     def step() -> None:
         nonlocal count
