@@ -605,6 +605,9 @@ def make_parser() -> argparse.ArgumentParser:
         "--stage", choices=("all", "build", "baselines", "train", "tables", "one", "checkpoint"), default="all"
     )
     p.add_argument("--checkpoint", help="--stage checkpoint: a trained checkpoint to score beside the baselines")
+    p.add_argument(
+        "--eval-rollouts", type=int, help="--stage checkpoint: GRT rollouts per scene (default: the checkpoint's)"
+    )
     p.add_argument("--splits", nargs="*", choices=SPLITS, default=list(SPLITS), help="splits to build")
     p.add_argument("--workers", type=int, default=2, help="builder processes")
     p.add_argument("--build-limit", type=int, help="build only the first N episodes of each split (smoke runs)")
@@ -649,8 +652,13 @@ def _budget(args: argparse.Namespace) -> Budget:
     )
 
 
-def score_checkpoint(recipe: Recipe, checkpoint: str, limit: int | None, argv: list[str] | None) -> str:
+def score_checkpoint(
+    recipe: Recipe, checkpoint: str, limit: int | None, argv: list[str] | None, *, rollouts: int | None = None
+) -> str:
     """Score a trained checkpoint on the recipe's test split beside the baselines, group by group.
+
+    ``rollouts`` replaces the checkpoint's ``qirl.num_rollouts_eval`` (the GRTs sampled per scene and clustered into
+    the K modes; the paper evaluates with 256), for a QIRL model.
 
     Writes ``<out>/checkpoint.json`` (the metrics of the model and of every baseline per group) and returns a
     markdown table of brier-minFDE_6 / minFDE_6 / MR_6 per group for the model, constant velocity and the 6-mode
@@ -660,6 +668,9 @@ def score_checkpoint(recipe: Recipe, checkpoint: str, limit: int | None, argv: l
     from fim_predictor.inference import load_predictor
 
     model, path = load_predictor(checkpoint, "cpu")
+    if rollouts is not None:
+        qirl = dataclasses.replace(model.config.qirl, num_rollouts_eval=rollouts)
+        model.config = dataclasses.replace(model.config, qirl=qirl)
     test = ShardDataset(split_dir(recipe, "test"))
     start = time.perf_counter()
     metrics = evaluate_grouped({"FiM": model_predictor(model), **BASELINES}, test, limit=limit)
@@ -667,6 +678,7 @@ def score_checkpoint(recipe: Recipe, checkpoint: str, limit: int | None, argv: l
         recipe.out / "checkpoint.json",
         {
             "checkpoint": str(path),
+            "eval_rollouts": model.config.qirl.num_rollouts_eval,
             "recipe": str(recipe.path),
             "samples": len(test) if limit is None else min(len(test), limit),
             "seconds": time.perf_counter() - start,
@@ -678,7 +690,8 @@ def score_checkpoint(recipe: Recipe, checkpoint: str, limit: int | None, argv: l
     )
     names = ("FiM", "constant velocity", "lane constant velocity, 6 modes")
     lines = [
-        f"Checkpoint {path} on {recipe.name} test samples (brier-minFDE_6 / minFDE_6 / MR_6):",
+        f"Checkpoint {path} ({model.config.qirl.num_rollouts_eval} eval rollouts) on {recipe.name} test samples"
+        " (brier-minFDE_6 / minFDE_6 / MR_6):",
         "",
         "| group | samples | " + " | ".join(names) + " | FiM / lane-CV-6 |",
         "|---|---:|" + "---:|" * (len(names) + 1),
@@ -734,7 +747,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.checkpoint:
             print("error: --stage checkpoint needs --checkpoint", file=sys.stderr)
             return 2
-        text = score_checkpoint(recipe, args.checkpoint, budget.max_test_samples, argv)
+        text = score_checkpoint(recipe, args.checkpoint, budget.max_test_samples, argv, rollouts=args.eval_rollouts)
         print(text)
         return 0
     log_path = recipe.out / "timings.json"

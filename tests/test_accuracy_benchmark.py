@@ -157,3 +157,6 @@ def test_score_checkpoint_puts_a_trained_model_beside_the_baselines(corpus):
     lane = stored["metrics"]["lane constant velocity, 6 modes"]["all"]["brier-minFDE_6"]
     assert "| all | 6 |" in text and f"{fim['brier-minFDE_6'] / lane:.2f} |" in text
     assert bench.main(["--recipe", str(recipe.path), "--out", str(recipe.out), "--stage", "checkpoint"]) == 2
+    assert "eval rollouts) on" in text
+    bench.score_checkpoint(recipe, str(checkpoint), 6, None, rollouts=8)
+    assert json.loads((recipe.out / "checkpoint.json").read_text())["eval_rollouts"] == 8
