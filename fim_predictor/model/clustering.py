@@ -87,16 +87,28 @@ def kmeans(points: torch.Tensor, k: int, *, iterations: int = 10) -> Clusters:
         counts = onehot.sum(dim=1)  # [B, K]
         summed = torch.bmm(onehot.transpose(1, 2), x)  # [B, K, D]
         centres = torch.where(counts[..., None] > 0, summed / counts.clamp(min=1)[..., None], centres)  # [B, K, D]
+    return _clusters(points, assign, seeds, k)
+
+
+def _clusters(points: torch.Tensor, assign: torch.Tensor, seeds: torch.Tensor, k: int) -> Clusters:
+    """The :class:`Clusters` of an assignment ``[B, L]`` to ``k`` clusters with seed points ``[B, K]``.
+
+    Means from the non-detached points (an empty cluster's is its seed point), clusters ordered by size, largest
+    first (stable), the assignment renumbered to that order.
+    """
+    n = points.shape[1]
+    onehot = torch.nn.functional.one_hot(assign, k).to(points.dtype)  # [B, L, K]
+    counts = onehot.sum(dim=1)  # [B, K]
     sizes = counts.long()  # [B, K]
     weights = onehot.transpose(1, 2) / counts.clamp(min=1)[..., None]  # [B, K, L]
-    seed_onehot = torch.nn.functional.one_hot(seeds, n).to(x.dtype)  # [B, K, L]
+    seed_onehot = torch.nn.functional.one_hot(seeds, n).to(points.dtype)  # [B, K, L]
     weights = torch.where(counts[..., None] > 0, weights, seed_onehot)  # [B, K, L]
     order = torch.sort(sizes, dim=1, descending=True, stable=True).indices  # [B, K]
     weights = weights.gather(1, order[..., None].expand(-1, -1, n))  # [B, K, L]
     sizes = sizes.gather(1, order)  # [B, K]
     rank = torch.argsort(order, dim=1)  # [B, K]: old cluster -> new position
     assign = rank.gather(1, assign)  # [B, L]
-    means = torch.bmm(weights.to(points.dtype), points)  # [B, K, D]
+    means = torch.bmm(weights, points)  # [B, K, D]
     return Clusters(means=means, sizes=sizes, assignment=assign, weights=weights)
 
 
@@ -160,15 +172,4 @@ def nms_clusters(points: torch.Tensor, k: int, *, radius: float) -> Clusters:
     own = torch.stack(primary, dim=1)  # [B, K] picked by density (the first always is)
     dist = torch.cdist(x, centres).masked_fill(~own[:, None], float("inf"))  # [B, L, K]
     assign = dist.argmin(dim=2)  # [B, L]
-    onehot = torch.nn.functional.one_hot(assign, k).to(x.dtype)  # [B, L, K]
-    counts = onehot.sum(dim=1)  # [B, K]
-    weights = onehot.transpose(1, 2) / counts.clamp(min=1)[..., None]  # [B, K, L]
-    seed_onehot = torch.nn.functional.one_hot(seeds_t, n).to(x.dtype)  # [B, K, L]
-    weights = torch.where(counts[..., None] > 0, weights, seed_onehot)  # [B, K, L]
-    sizes = counts.long()  # [B, K]
-    order = torch.sort(sizes, dim=1, descending=True, stable=True).indices  # [B, K]
-    weights = weights.gather(1, order[..., None].expand(-1, -1, n))  # [B, K, L]
-    sizes = sizes.gather(1, order)  # [B, K]
-    assign = torch.argsort(order, dim=1).gather(1, assign)  # [B, L]
-    means = torch.bmm(weights.to(points.dtype), points)  # [B, K, D]
-    return Clusters(means=means, sizes=sizes, assignment=assign, weights=weights)
+    return _clusters(points, assign, seeds_t, k)

@@ -30,6 +30,7 @@ GRT_FACTORS: dict[str, float] = {"S": 1.0, "M": 1.5, "L": 2.0}
 Reasoner = Literal["none", "cross_attention", "qirl"]
 Head = Literal["mlp", "mamba", "bimamba"]
 Anchor = Literal["none", "cv", "grt", "blend"]
+Clustering = Literal["kmeans", "nms"]
 
 
 @dataclass
@@ -258,7 +259,7 @@ class DecoderConfig:
     member_weights: bool = False
     proposal_context_attention: bool = True
     kmeans_iterations: int = 10
-    clustering: str = "kmeans"
+    clustering: Clustering = "kmeans"
     nms_radius: float = 2.0
     anchor: Anchor = "cv"
     lane_anchor: bool = False
