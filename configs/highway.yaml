@@ -32,7 +32,7 @@ model:
   # path (grt_query). The constant-velocity part of that mix follows the target's lane, each proposal on the lane
   # branch nearest its GRT (lane_anchor; a straight line where no lane matches). Drop these for the paper's full size.
   decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3, anchor: blend, grt_query: true,
-            lane_anchor: true}
+            lane_anchor: true, lane_scores: true}
 data:
   source: highway
   sample: {max_agents: 16, max_lanes: 48}

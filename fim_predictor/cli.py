@@ -15,6 +15,7 @@ _COMMANDS = {
     "train": ("fim_predictor.train", "train FiM from a YAML config (configs/*.yaml); torchrun for DDP"),
     "evaluate": ("fim_predictor.evaluate", "metrics of a checkpoint on a dataset split vs constant velocity"),
     "predict": ("fim_predictor.predict", "predict one agent of a scene file: JSON + picture"),
+    "calibrate": ("fim_predictor.temperature", "fit the temperature of a checkpoint's probabilities on held-out data"),
 }
 
 

@@ -1,8 +1,9 @@
 """``fim quickstart``: train a small FiM on fresh highway-env scenes, evaluate it against constant velocity, draw it.
 
 The main job of the README. It trains with ``configs/highway.yaml`` (600 / 100 generated scenes, 15 epochs: about
-7 minutes of training on 2 CPU cores, plus generating the scenes), evaluates the best checkpoint on the held-out
-validation scenes beside the constant-velocity baseline (``eval.json``, the table printed), and draws predictions
+7 minutes of training on 2 CPU cores, plus generating the scenes), fits the temperature of the best checkpoint's
+probabilities on the held-out validation scenes (``fim calibrate``, :mod:`fim_predictor.temperature`), evaluates it
+on the same scenes beside the constant-velocity baseline (``eval.json``, the table printed), and draws predictions
 for new scenes that neither split contains (``pictures/*.png``). Everything lands in ``--out`` (default
 ``runs/quickstart``); rerunning the same command resumes an interrupted run.
 """
@@ -10,6 +11,7 @@ for new scenes that neither split contains (``pictures/*.png``). Everything land
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -36,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     from fim_predictor.evaluate import BASELINE_ROW, MODEL_ROW, evaluate_model, open_split
     from fim_predictor.inference import load_predictor
     from fim_predictor.submissions._io import atomic_write_json, check_output_file
+    from fim_predictor.temperature import calibrate_checkpoint
     from fim_predictor.training import ConfigError, load_config, train
 
     args = make_parser().parse_args(argv)
@@ -44,14 +47,19 @@ def main(argv: list[str] | None = None) -> int:
         config = load_config(args.config, [*args.set, f"out={out}"])
         eval_json = check_output_file(out / "eval.json", "the evaluation report")  # before training, not after
         result = train(config, resume="auto" if (out / "last.pt").exists() else None)
+        val = open_split(out / "data", "val")
+        fit = calibrate_checkpoint(out / "best.pt", val)  # decoder.score_temperature, on the same held-out samples
         model, checkpoint = load_predictor(out / "best.pt")
-        report, _ = evaluate_model(model, open_split(out / "data", "val"), progress=False)
+        report, _ = evaluate_model(model, val, progress=False)
+        report["temperature"] = dataclasses.asdict(fit)
         atomic_write_json(eval_json, report)
     except (ConfigError, FiMDataError, ValueError, OSError) as error:
         print(f"fim quickstart: error: {error}", file=sys.stderr)
         return 1
     print(
-        f"\ntrained {result.step} steps in {result.seconds:.0f} s; {checkpoint} on {report['samples']} val samples:\n"
+        f"\ntrained {result.step} steps in {result.seconds:.0f} s; probabilities' temperature {fit.temperature:g} "
+        f"(fitted on the {fit.samples} val samples: mean (1 - p_best)^2 {fit.before:.4f} -> {fit.after:.4f}); "
+        f"{checkpoint} on {report['samples']} val samples:\n"
     )
     print(report["table"])
     key = "brier-minFDE_6"

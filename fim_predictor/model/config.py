@@ -20,6 +20,7 @@ is masked, so the demo is then as long as the data allows).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -231,6 +232,14 @@ class DecoderConfig:
         lane_anchor: The constant-velocity part of the ``"cv"`` and ``"blend"`` anchors follows the target's current
             lane (its branches; with GRTs each proposal takes the branch nearest its GRT path) instead of a straight
             line (:func:`~fim_predictor.model.anchors.lane_anchors`); off in checkpoints made before it.
+        lane_scores: Each mode's logit adds a learned term of where the mode ends relative to the target's lane
+            paths (distance to the straightest branch and to the nearest, and the offset along and across the
+            heading; :mod:`fim_predictor.model.lane_scores`). The mode nearest the lane-following path wins most
+            often, which the score head did not learn from the mode features alone. Off in checkpoints made
+            before it.
+        score_temperature: ``T`` of the probabilities, ``softmax(logits / T)``. Training leaves it at 1 (the
+            classification loss reads the logits); ``fim calibrate`` (:mod:`fim_predictor.temperature`) fits it on
+            held-out samples after training and writes it into the checkpoint.
         token_stride: Future steps per trajectory query token of the refinement and the mode decoder (``r``): the
             (Bi-)Mamba and the refinement's cross-attention run over ``Tf / r`` tokens, each embedding and
             regressing ``r`` consecutive steps. 1 = one token per step (the paper's ``Q_T`` in ``R^{K x Tf x C}``);
@@ -263,6 +272,8 @@ class DecoderConfig:
     nms_radius: float = 2.0
     anchor: Anchor = "cv"
     lane_anchor: bool = False
+    lane_scores: bool = False
+    score_temperature: float = 1.0
     query_inputs: bool = True
     grt_query: bool = False
     token_stride: int = 1
@@ -283,6 +294,8 @@ class DecoderConfig:
             raise ValueError("kmeans_iterations and refine_layers must be >= 0")
         if self.clustering not in ("kmeans", "nms"):
             raise ValueError(f"clustering must be 'kmeans' or 'nms', got {self.clustering!r}")
+        if not (math.isfinite(self.score_temperature) and self.score_temperature > 0):
+            raise ValueError(f"score_temperature must be a finite number > 0, got {self.score_temperature}")
         if not self.nms_radius > 0:
             raise ValueError(f"nms_radius must be > 0, got {self.nms_radius}")
         if self.token_stride < 1:

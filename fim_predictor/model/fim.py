@@ -23,6 +23,7 @@ from fim_predictor.model.context_encoder import Context, ContextEncoder, agent_p
 from fim_predictor.model.contract import check_compatible
 from fim_predictor.model.cross_attention_reasoner import CrossAttentionReasoner
 from fim_predictor.model.grid_queries import GridQueries
+from fim_predictor.model.lane_scores import LANE_SCORE_FEATURES, lane_relation
 from fim_predictor.model.map_encoder import MapEncoder
 from fim_predictor.model.member_weights import MemberWeights
 from fim_predictor.model.mode_decoder import ModeDecoder, ScoreHead
@@ -142,6 +143,7 @@ class FiMModel(nn.Module):
                 detach_reward=config.ogm.detach_reward,
             )
         self.trajectory_queries = self.mode_decoder = None
+        lane_features = LANE_SCORE_FEATURES if dec.lane_scores else 0
         if dec.refinement:
             self.trajectory_queries = TrajectoryQueries(
                 c,
@@ -158,10 +160,13 @@ class FiMModel(nn.Module):
                 mode_self_attention=dec.mode_self_attention,
                 token_stride=dec.token_stride,
                 relative_scores=dec.relative_scores,
+                lane_features=lane_features,
                 **attention,
             )
         self.member_weights = MemberWeights(c) if dec.refinement and dec.member_weights else None
-        self.proposal_score_head = None if dec.refinement else ScoreHead(c, relative=dec.relative_scores)
+        self.proposal_score_head = None
+        if not dec.refinement:
+            self.proposal_score_head = ScoreHead(c, relative=dec.relative_scores, lane_features=lane_features)
 
     # ------------------------------------------------------------------------------------------------ parts
     def encode(self, batch: Batch) -> Context:
@@ -209,6 +214,15 @@ class FiMModel(nn.Module):
             return cv_anchor(batch)[:, None]  # [B, 1, Tf, 2]
         lanes = lane_anchors(batch)  # [B, M, Tf, 2]
         return lanes[:, :1] if grt is None else nearest_paths(lanes, grt)  # [B, 1 or L, Tf, 2]
+
+    def mode_lane_relation(self, batch: Batch, modes: torch.Tensor) -> torch.Tensor | None:
+        """``[B, K, G]`` where each mode ends relative to the target's lane (``decoder.lane_scores``), else None.
+
+        See :mod:`fim_predictor.model.lane_scores`; the lane paths are the lane anchor's (cached per sample).
+        """
+        if not self.config.decoder.lane_scores:
+            return None
+        return lane_relation(modes, lane_anchors(batch))  # [B, K, G]
 
     def grt_paths(self, batch: Batch, reasoning: Reasoning | None) -> torch.Tensor:
         """``[B, L, Tf, 2]`` each GRT driven from the target's current speed to its last cell (no gradient)."""
@@ -287,13 +301,15 @@ class FiMModel(nn.Module):
                     base = self.member_weights(all_props, member_logits, clusters.weights)  # [B, K, Tf, 2]
                 queries = self.trajectory_queries(base, features, context)  # [B, K, Tf, C]
             with record_function("fim/mode_decoder"):  # scope fim/mamba inside
-                modes = self.mode_decoder(queries, fraction)  # offsets [B, K, Tf, 2], logits [B, K]
+                lane = self.mode_lane_relation(batch, base)  # [B, K, G] or None
+                modes = self.mode_decoder(queries, fraction, lane)  # offsets [B, K, Tf, 2], logits [B, K]
                 trajectories = base + modes.offsets  # [B, K, Tf, 2]
                 logits = modes.logits  # [B, K]
         else:
             with record_function("fim/mode_decoder"):
                 trajectories = centres  # [B, K, Tf, 2]
-                logits = self.proposal_score_head(features, fraction)  # [B, K]
+                lane = self.mode_lane_relation(batch, centres)  # [B, K, G] or None
+                logits = self.proposal_score_head(features, fraction, lane)  # [B, K]
         occupancy = None
         if self.occupancy_head is not None:
             with record_function("fim/occupancy"):
@@ -303,7 +319,7 @@ class FiMModel(nn.Module):
                 )  # [B, T_ogm, H, W]
         return FiMOutput(
             trajectories=trajectories,
-            probabilities=torch.softmax(logits, dim=-1),
+            probabilities=torch.softmax(logits / cfg.decoder.score_temperature, dim=-1),  # decoder.score_temperature
             logits=logits,
             proposals=centres,
             all_proposals=all_props,

@@ -41,26 +41,40 @@ class ScoreHead(nn.Module):
     differences first; the size prior starts the probabilities at the share of GRTs in each cluster (the GRTs are
     samples of the MaxEnt policy, so that share is its estimate of the mode's probability) instead of at uniform.
 
+    Lane term (``lane_features > 0``, ``decoder.lane_scores``): ``+ MLP(lane relation)``, a second small MLP of
+    where the mode ends relative to the target's lane (:func:`~fim_predictor.model.lane_scores.lane_relation`),
+    kept apart from the feature MLP so that its few inputs are not drowned by the ``2C`` feature inputs.
+
     Args:
         hidden: ``C``.
         relative: Use the relative form.
+        lane_features: ``G`` inputs of the lane term (0: none).
     """
 
-    def __init__(self, hidden: int, relative: bool = False) -> None:
+    def __init__(self, hidden: int, relative: bool = False, lane_features: int = 0) -> None:
         super().__init__()
         self.relative = relative
         self.net = mlp(2 * hidden + 1 if relative else hidden + 1, hidden, 1)
         self.prior_weight = nn.Parameter(torch.ones(())) if relative else None
+        self.lane_net = mlp(lane_features, hidden, 1) if lane_features > 0 else None
 
-    def forward(self, features: torch.Tensor, size_fraction: torch.Tensor) -> torch.Tensor:
-        """``[B, K, C]``, ``[B, K]`` -> ``[B, K]`` logits."""
+    def forward(
+        self, features: torch.Tensor, size_fraction: torch.Tensor, lane: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``[B, K, C]``, ``[B, K]`` (and ``[B, K, G]`` with the lane term) -> ``[B, K]`` logits."""
+        if (lane is None) != (self.lane_net is None):
+            raise ValueError("the lane relation is needed exactly when the head has a lane term (decoder.lane_scores)")
         fraction = size_fraction[..., None].to(features.dtype)  # [B, K, 1]
         if not self.relative:
-            return self.net(torch.cat([features, fraction], dim=-1))[..., 0]  # [B, K]
-        centred = features - features.mean(dim=1, keepdim=True)  # [B, K, C]
-        logits = self.net(torch.cat([centred, features, fraction], dim=-1))[..., 0]  # [B, K]
-        prior = torch.log(size_fraction.to(features.dtype).clamp(min=1e-3))  # [B, K] empty clusters stay finite
-        return logits + self.prior_weight * prior  # [B, K]
+            logits = self.net(torch.cat([features, fraction], dim=-1))[..., 0]  # [B, K]
+        else:
+            centred = features - features.mean(dim=1, keepdim=True)  # [B, K, C]
+            logits = self.net(torch.cat([centred, features, fraction], dim=-1))[..., 0]  # [B, K]
+            prior = torch.log(size_fraction.to(features.dtype).clamp(min=1e-3))  # [B, K] empty clusters stay finite
+            logits = logits + self.prior_weight * prior  # [B, K]
+        if self.lane_net is not None:
+            logits = logits + self.lane_net(lane.to(features.dtype))[..., 0]  # [B, K]
+        return logits
 
 
 class ModeDecoder(nn.Module):
@@ -84,6 +98,7 @@ class ModeDecoder(nn.Module):
         mode_self_attention: Self-attention over the ``K`` mode tokens.
         token_stride: ``r``, future steps per query token (each regresses ``r`` offsets).
         relative_scores: The relative form of :class:`ScoreHead`.
+        lane_features: ``G`` inputs of the score head's lane term (0: none).
         num_heads: Heads of the mode self-attention.
         dropout: Dropout of the mode self-attention.
     """
@@ -99,6 +114,7 @@ class ModeDecoder(nn.Module):
         token_stride: int,
         relative_scores: bool,
         num_heads: int,
+        lane_features: int = 0,
         dropout: float,
     ) -> None:
         super().__init__()
@@ -123,14 +139,17 @@ class ModeDecoder(nn.Module):
         self.mode_attention = TransformerLayer(hidden, num_heads, dropout, cross=False) if mode_self_attention else None
         self.stride = token_stride
         self.offset_head = mlp(hidden, hidden, 2 * self.stride)
-        self.score_head = ScoreHead(hidden, relative=relative_scores)
+        self.score_head = ScoreHead(hidden, relative=relative_scores, lane_features=lane_features)
 
-    def forward(self, queries: torch.Tensor, size_fraction: torch.Tensor) -> ModeOutput:
+    def forward(
+        self, queries: torch.Tensor, size_fraction: torch.Tensor, lane: torch.Tensor | None = None
+    ) -> ModeOutput:
         """Decode modes.
 
         Args:
             queries: ``[B, K, Tf / r, C]`` trajectory queries, one per ``r = token_stride`` steps.
             size_fraction: ``[B, K]`` cluster sizes / L.
+            lane: ``[B, K, G]`` lane relation of the modes (with the score head's lane term).
 
         Returns:
             :class:`ModeOutput`.
@@ -155,4 +174,4 @@ class ModeDecoder(nn.Module):
             mode = self.mode_attention(mode)  # [B, K, C]
         offsets = self.offset_head(steps.view(b, k, tf, c) + mode[:, :, None])  # [B, K, Tf/r, 2r]
         offsets = offsets.reshape(b, k, tf * self.stride, 2)  # [B, K, Tf, 2] each token regresses its r steps
-        return ModeOutput(offsets=offsets, logits=self.score_head(mode, size_fraction))  # [B, K]
+        return ModeOutput(offsets=offsets, logits=self.score_head(mode, size_fraction, lane))  # [B, K]
