@@ -30,7 +30,10 @@ model:
   # learned mix of the constant-velocity extrapolation and their own GRT driven at the current speed (anchor: blend;
   # with the default cv anchor the modes of some seeds sat on one line for 5 epochs), and each query embeds its GRT's
   # path (grt_query). The constant-velocity part of that mix follows the target's lane, each proposal on the lane
-  # branch nearest its GRT (lane_anchor; a straight line where no lane matches). Drop these for the paper's full size.
+  # branch nearest its GRT (lane_anchor; a straight line where no lane matches). Each mode's logit adds a learned term
+  # of where it ends relative to the lane paths (lane_scores: the mode nearest the lane-following path wins most
+  # often). Drop these for the paper's full size. `fim quickstart` then fits the probabilities' temperature on the
+  # validation scenes (fim calibrate, decoder.score_temperature).
   decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3, anchor: blend, grt_query: true,
             lane_anchor: true, lane_scores: true}
 data:
