@@ -16,6 +16,7 @@ import json
 
 import pytest
 
+from fim_predictor.checkpoint import load_checkpoint
 from fim_predictor.quickstart import main as quickstart
 
 SMALL = [
@@ -34,7 +35,11 @@ def _mpl(tmp_path, monkeypatch):
 def test_small_fim_beats_constant_velocity_with_diverse_modes(tmp_path) -> None:
     out = tmp_path / "guard"
     assert quickstart(["--out", str(out), "--pictures", "0", "--set", *SMALL]) == 0
-    rows = json.loads((out / "eval.json").read_text())["rows"]
+    report = json.loads((out / "eval.json").read_text())
+    rows = report["rows"]
+    fit = report["temperature"]  # fitted on the same held-out scenes and written into best.pt
+    assert fit["samples"] == report["samples"] and fit["after"] <= fit["before"]
+    assert load_checkpoint(out / "best.pt").config.decoder.score_temperature == fit["temperature"]
     fim, cv = rows["FiM"]["argoverse"], rows["constant velocity"]["argoverse"]
     assert fim["brier-minFDE_6"] < 0.95 * cv["brier-minFDE_6"], (fim, cv)
     assert fim["minFDE_6"] < 0.9 * cv["minFDE_6"], (fim, cv)

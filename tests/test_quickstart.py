@@ -54,17 +54,20 @@ def test_quickstart_default_beats_constant_velocity(tmp_path):
 
 @pytest.mark.parametrize("fault", ["eval_json_is_dir", "disk_full"])
 def test_quickstart_unwritable_eval_json_is_a_clean_error(tmp_path, capsys, monkeypatch, fault):
-    """Training, loading and evaluating are stubbed out: only the writing of ``eval.json`` is under test."""
+    """Training, calibrating, loading and evaluating are stubbed: only the writing of ``eval.json`` is under test."""
     import errno
     import os
     from types import SimpleNamespace
 
     import fim_predictor.evaluate
     import fim_predictor.inference
+    import fim_predictor.temperature
     import fim_predictor.training
 
     trained = []
     monkeypatch.setattr(fim_predictor.training, "train", lambda config, resume: trained.append(1))
+    fit = fim_predictor.temperature.TemperatureFit(temperature=1.0, objective="brier", before=0.5, after=0.5, samples=1)
+    monkeypatch.setattr(fim_predictor.temperature, "calibrate_checkpoint", lambda path, data: fit)
     monkeypatch.setattr(fim_predictor.inference, "load_predictor", lambda path: (SimpleNamespace(), path))
     monkeypatch.setattr(fim_predictor.evaluate, "open_split", lambda data, split: [])
     monkeypatch.setattr(fim_predictor.evaluate, "evaluate_model", lambda *a, **k: ({"samples": 1}, None))
