@@ -34,6 +34,7 @@ import torch
 
 from fim_env.errors import FiMDataError
 from fim_predictor.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from fim_predictor.inference import resolve_device, rollout_generator, run_model
 from fim_predictor.losses.regression import endpoint_errors
 from fim_predictor.model.fim import FiMModel
 
@@ -120,7 +121,6 @@ def collect_scores(
         ValueError: When no sample is usable.
     """
     from fim_predictor.evaluate import _usable_batches
-    from fim_predictor.inference import rollout_generator, run_model
 
     model.eval()
     generator = rollout_generator(model, seed)
@@ -144,6 +144,7 @@ def calibrate_checkpoint(
     objective: Objective = "brier",
     batch_size: int = 16,
     seed: int | None = None,
+    device: str | torch.device = "cpu",
 ) -> TemperatureFit:
     """Fit ``decoder.score_temperature`` of a checkpoint on ``dataset`` and write it (in place, or to ``out``).
 
@@ -159,7 +160,7 @@ def calibrate_checkpoint(
         model.load_state_dict(loaded.weights)
     except RuntimeError as error:
         raise CheckpointError(f"checkpoint {checkpoint}: weights do not fit the model: {error}") from error
-    logits, errors, _ = collect_scores(model, dataset, batch_size=batch_size, seed=seed)
+    logits, errors, _ = collect_scores(model.to(resolve_device(device)), dataset, batch_size=batch_size, seed=seed)
     fit = fit_temperature(logits=logits, errors=errors, objective=objective)
     decoder = dataclasses.replace(loaded.config.decoder, score_temperature=fit.temperature)
     save_checkpoint(
@@ -181,6 +182,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the calibrated checkpoint here instead of in place")
     p.add_argument("--objective", choices=("brier", "nll"), default="brier", help="what T minimises (default brier)")
     p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--device", default="cpu", help="cpu (default), auto (CUDA if available), cuda, cuda:N")
     p.add_argument("--json", help="also write the fit as JSON here")
     return p
 
@@ -198,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
             out=args.out,
             objective=args.objective,
             batch_size=args.batch_size,
+            device=args.device,
         )
         if args.json:
             atomic_write_json(args.json, dataclasses.asdict(fit))
