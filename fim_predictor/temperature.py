@@ -150,6 +150,18 @@ def calibrate_checkpoint(
 
     Every other part of the checkpoint (weights, moving average, optimiser and data state, metrics) is kept.
 
+    Args:
+        checkpoint: The checkpoint file.
+        dataset: Held-out samples to fit on (e.g. the run's validation split).
+        out: Where to write the calibrated checkpoint; None: over ``checkpoint`` (atomically).
+        objective: ``"brier"`` or ``"nll"`` (see the module docstring).
+        batch_size: Samples per forward pass (the rollouts are drawn per pass, as in ``fim evaluate``).
+        seed: Rollout generator seed (None: ``qirl.eval_seed``).
+        device: Where the model runs.
+
+    Returns:
+        The :class:`TemperatureFit` written.
+
     Raises:
         CheckpointError: For an unreadable checkpoint or weights that do not fit.
         ValueError: As :func:`collect_scores` and :func:`fit_temperature`.
