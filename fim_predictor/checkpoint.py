@@ -55,6 +55,7 @@ __all__ = [
     "load_model",
     "migrate_config_dict",
     "model_config_from_dict",
+    "model_from_checkpoint",
     "model_config_to_dict",
     "save_checkpoint",
 ]
@@ -514,12 +515,21 @@ def load_model(
             a, b = _resolved_dict(config), _resolved_dict(checkpoint.config)
             shown = ", ".join(f"{k} (requested {_get(a, k)!r}, checkpoint {_get(b, k)!r})" for k in diff[:10])
             raise CheckpointError(f"checkpoint {path} was trained with another model config: {shown}")
+    return model_from_checkpoint(checkpoint, path).to(device).eval()
+
+
+def model_from_checkpoint(checkpoint: Checkpoint, path: str | os.PathLike[str]) -> FiMModel:
+    """A :class:`FiMModel` of a loaded checkpoint's config holding its weights (the moving average if kept), on CPU.
+
+    Raises:
+        CheckpointError: If the weights do not fit the model (naming ``path``).
+    """
     model = FiMModel(checkpoint.config)
     try:
         model.load_state_dict(checkpoint.weights)
     except RuntimeError as error:
         raise CheckpointError(f"checkpoint {path}: weights do not fit the model: {error}") from error
-    return model.to(device).eval()
+    return model
 
 
 def _get(d: dict[str, Any], dotted: str) -> Any:

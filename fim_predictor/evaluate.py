@@ -53,7 +53,16 @@ from fim_predictor.model.fim import FiMModel
 from fim_predictor.submissions import FORMATS
 from fim_predictor.submissions._io import atomic_write_json, check_output_file
 
-__all__ = ["MODEL_ROW", "BASELINE_ROW", "evaluate_model", "main", "make_parser", "open_split", "write_submission"]
+__all__ = [
+    "MODEL_ROW",
+    "BASELINE_ROW",
+    "evaluate_model",
+    "main",
+    "make_parser",
+    "open_split",
+    "usable_batches",
+    "write_submission",
+]
 
 MODEL_ROW = "FiM"
 BASELINE_ROW = "constant velocity"
@@ -186,7 +195,7 @@ def evaluate_model(
     skipped: Counter[str] = Counter()
     examples: list[str] = []
     batches = tqdm(
-        _usable_batches(dataset, n, batch_size, skipped, examples),
+        usable_batches(dataset, n, batch_size, skipped, examples),
         total=-(-n // batch_size),
         desc="evaluate",
         unit="batch",
@@ -229,7 +238,7 @@ def evaluate_model(
     return report, Predictions.concat(parts)
 
 
-def _usable_batches(
+def usable_batches(
     dataset: torch.utils.data.Dataset, n: int, batch_size: int, skipped: Counter[str], examples: list[str]
 ) -> Iterator[Batch]:
     """Batches of consecutive samples among the first ``n``, leaving out unusable ones.

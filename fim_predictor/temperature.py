@@ -33,7 +33,7 @@ from typing import Literal
 import torch
 
 from fim_env.errors import FiMDataError
-from fim_predictor.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from fim_predictor.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint, save_checkpoint
 from fim_predictor.inference import resolve_device, rollout_generator, run_model
 from fim_predictor.losses.regression import endpoint_errors
 from fim_predictor.model.fim import FiMModel
@@ -120,13 +120,13 @@ def collect_scores(
     Raises:
         ValueError: When no sample is usable.
     """
-    from fim_predictor.evaluate import _usable_batches
+    from fim_predictor.evaluate import usable_batches
 
     model.eval()
     generator = rollout_generator(model, seed)
     skipped: Counter[str] = Counter()
     logits, errors = [], []
-    for batch in _usable_batches(dataset, len(dataset), batch_size, skipped, []):  # type: ignore[arg-type]
+    for batch in usable_batches(dataset, len(dataset), batch_size, skipped, []):  # type: ignore[arg-type]
         out = run_model(model, batch, generator=generator)
         future = batch.future.to(out.trajectories.device, out.trajectories.dtype)
         logits.append(out.logits.cpu())  # [B, K]
@@ -167,11 +167,7 @@ def calibrate_checkpoint(
         ValueError: As :func:`collect_scores` and :func:`fit_temperature`.
     """
     loaded = load_checkpoint(checkpoint, map_location="cpu")
-    model = FiMModel(loaded.config)
-    try:
-        model.load_state_dict(loaded.weights)
-    except RuntimeError as error:
-        raise CheckpointError(f"checkpoint {checkpoint}: weights do not fit the model: {error}") from error
+    model = model_from_checkpoint(loaded, checkpoint)
     logits, errors, _ = collect_scores(model.to(resolve_device(device)), dataset, batch_size=batch_size, seed=seed)
     fit = fit_temperature(logits=logits, errors=errors, objective=objective)
     decoder = dataclasses.replace(loaded.config.decoder, score_temperature=fit.temperature)

@@ -186,43 +186,52 @@ class FiMModel(nn.Module):
         )
 
     def anchors(
-        self, batch: Batch, reasoning: Reasoning | None, paths: torch.Tensor | None = None
+        self,
+        batch: Batch,
+        reasoning: Reasoning | None,
+        paths: torch.Tensor | None = None,
+        *,
+        lanes: torch.Tensor | None = None,
     ) -> torch.Tensor | None:
         """The proposal anchors of ``decoder.anchor`` (see :mod:`fim_predictor.model.anchors`).
 
         ``[B, L, Tf, 2]`` for ``"grt"`` and ``"blend"``, ``[B, 1, Tf, 2]`` for ``"cv"``, None for ``"none"``;
-        ``paths`` are the :meth:`grt_paths` when the caller has them.
+        ``paths`` are the :meth:`grt_paths` and ``lanes`` the :func:`lane_anchors` when the caller has them.
         """
         kind = self.config.proposal_anchor
         if kind == "none":
             return None
         if kind == "cv":
-            return self.cv_paths(batch, None)  # [B, 1, Tf, 2]
+            return self.cv_paths(batch, None, lanes=lanes)  # [B, 1, Tf, 2]
         grt = self.grt_paths(batch, reasoning) if paths is None else paths  # [B, L, Tf, 2]
         if kind == "grt":
             return grt
-        cv = self.cv_paths(batch, grt).to(grt.dtype)  # [B, 1 or L, Tf, 2]
+        cv = self.cv_paths(batch, grt, lanes=lanes).to(grt.dtype)  # [B, 1 or L, Tf, 2]
         return cv + torch.sigmoid(self.anchor_mix) * (grt - cv)  # [B, L, Tf, 2]
 
-    def cv_paths(self, batch: Batch, grt: torch.Tensor | None) -> torch.Tensor:
+    def cv_paths(self, batch: Batch, grt: torch.Tensor | None, *, lanes: torch.Tensor | None = None) -> torch.Tensor:
         """The constant-speed part of the ``"cv"`` and ``"blend"`` anchors (no gradient).
 
         Straight: ``[B, 1, Tf, 2]``. With ``decoder.lane_anchor``: along the lane, ``[B, 1, Tf, 2]`` (the
-        straightest branch) without GRTs, ``[B, L, Tf, 2]`` (the branch nearest each GRT path) with them.
+        straightest branch) without GRTs, ``[B, L, Tf, 2]`` (the branch nearest each GRT path) with them;
+        ``lanes`` are the batch's :func:`lane_anchors` when the caller has them.
         """
         if not self.config.decoder.lane_anchor:
             return cv_anchor(batch)[:, None]  # [B, 1, Tf, 2]
-        lanes = lane_anchors(batch)  # [B, M, Tf, 2]
+        lanes = lane_anchors(batch) if lanes is None else lanes  # [B, M, Tf, 2]
         return lanes[:, :1] if grt is None else nearest_paths(lanes, grt)  # [B, 1 or L, Tf, 2]
 
-    def mode_lane_relation(self, batch: Batch, modes: torch.Tensor) -> torch.Tensor | None:
+    def mode_lane_relation(
+        self, batch: Batch, modes: torch.Tensor, *, lanes: torch.Tensor | None = None
+    ) -> torch.Tensor | None:
         """``[B, K, G]`` where each mode ends relative to the target's lane (``decoder.lane_scores``), else None.
 
-        See :mod:`fim_predictor.model.lane_scores`; the lane paths are the lane anchor's (cached per sample).
+        See :mod:`fim_predictor.model.lane_scores`; the lane paths are the lane anchor's (``lanes`` when the
+        caller has them).
         """
         if not self.config.decoder.lane_scores:
             return None
-        return lane_relation(modes, lane_anchors(batch))  # [B, K, G]
+        return lane_relation(modes, lane_anchors(batch) if lanes is None else lanes)  # [B, K, G]
 
     def grt_paths(self, batch: Batch, reasoning: Reasoning | None) -> torch.Tensor:
         """``[B, L, Tf, 2]`` each GRT driven from the target's current speed to its last cell (no gradient)."""
@@ -277,7 +286,9 @@ class FiMModel(nn.Module):
             path = None
             if cfg.decoder.grt_query and reasoning is not None and reasoning.positions is not None:
                 path = self.grt_paths(batch, reasoning)  # [B, L, Tf, 2]
-            anchor = self.anchors(batch, reasoning, path)  # [B, L or 1, Tf, 2] or None
+            dec = cfg.decoder
+            lanes = lane_anchors(batch) if dec.lane_anchor or dec.lane_scores else None  # [B, M, Tf, 2], once
+            anchor = self.anchors(batch, reasoning, path, lanes=lanes)  # [B, L or 1, Tf, 2] or None
             proposals = self.proposal_decoder(context, reasoning, anchor=anchor, path=path)  # [B, L, Tf, 2], [B, L, C]
         with record_function("fim/clustering"):
             all_props = proposals.trajectories  # [B, L, Tf, 2]
@@ -301,14 +312,14 @@ class FiMModel(nn.Module):
                     base = self.member_weights(all_props, member_logits, clusters.weights)  # [B, K, Tf, 2]
                 queries = self.trajectory_queries(base, features, context)  # [B, K, Tf, C]
             with record_function("fim/mode_decoder"):  # scope fim/mamba inside
-                lane = self.mode_lane_relation(batch, base)  # [B, K, G] or None
+                lane = self.mode_lane_relation(batch, base, lanes=lanes)  # [B, K, G] or None
                 modes = self.mode_decoder(queries, fraction, lane)  # offsets [B, K, Tf, 2], logits [B, K]
                 trajectories = base + modes.offsets  # [B, K, Tf, 2]
                 logits = modes.logits  # [B, K]
         else:
             with record_function("fim/mode_decoder"):
                 trajectories = centres  # [B, K, Tf, 2]
-                lane = self.mode_lane_relation(batch, centres)  # [B, K, G] or None
+                lane = self.mode_lane_relation(batch, centres, lanes=lanes)  # [B, K, G] or None
                 logits = self.proposal_score_head(features, fraction, lane)  # [B, K]
         occupancy = None
         if self.occupancy_head is not None:
