@@ -102,6 +102,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "depth8": {"model.decoder.mamba_layers": 8},
     "grt_m": {"model.grt_horizon": "M"},
     "grt_l": {"model.grt_horizon": "L"},
+    "member_weights": {"model.decoder.member_weights": True},
 }
 """Variant name -> trainer ``--set`` overrides (dotted keys)."""
 
@@ -118,6 +119,7 @@ TABLES: dict[str, tuple[str, list[tuple[str, str]]]] = {
     "direction": ("Mamba direction", [("uni-directional", "unimamba"), ("bi-directional", "full")]),
     "depth": ("Mamba depth", [("2", "full"), ("4", "depth4"), ("8", "depth8")]),
     "grt": ("GRT supervision horizon", [("S", "full"), ("M", "grt_m"), ("L", "grt_l")]),
+    "members": ("Where the refinement starts", [("cluster mean", "full"), ("member weights", "member_weights")]),
 }
 """Table name -> (title, [(row label, variant)]). The base model has 2 Mamba layers (the CPU budget of
 configs/highway.yaml; the paper's best is 4), so the depth table's "2" row is the full model's runs."""

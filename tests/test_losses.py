@@ -108,14 +108,32 @@ def test_focal_loss_matches_torchvision() -> None:
 def test_total_is_the_weighted_sum() -> None:
     torch.manual_seed(0)
     config = tiny_config()
-    config.loss = LossConfig(ogm_weight=0.5, reg_weight=2.0, cls_weight=3.0, proposal_weight=0.25)
+    config.loss = LossConfig(ogm_weight=0.5, reg_weight=2.0, cls_weight=3.0, proposal_weight=0.25, mean_weight=0.5)
     batch = tiny_batch(config, scenes=1, targets=2)
     model = FiMModel(config)
     out = model(batch, generator=torch.Generator().manual_seed(0))
     terms = fim_loss(out, batch, config)
-    reg = terms.reg_proposal + 0.25 * terms.reg_all + terms.reg_refined
+    reg = 0.5 * terms.reg_proposal + 0.25 * terms.reg_all + terms.reg_refined
     expected = terms.irl + 0.5 * terms.ogm + 2.0 * reg + 3.0 * terms.cls
     torch.testing.assert_close(terms.total, expected)
     # irl is the per-cell NLL (normalize_irl): the raw NLL / (H_plan + 1)
     torch.testing.assert_close(terms.irl, out.irl_nll.mean() / 9)
     assert set(terms.as_dict()) == {"total", "irl", "ogm", "reg_proposal", "reg_all", "reg_refined", "cls"}
+
+
+def test_mean_weight_zero_leaves_the_cluster_means_unregressed() -> None:
+    torch.manual_seed(0)
+    config = tiny_config()
+    config.loss = LossConfig(mean_weight=0.0, proposal_weight=0.0, cls_weight=0.0, ogm_weight=0.0)
+    batch = tiny_batch(config, scenes=1, targets=2)
+    model = FiMModel(config)
+    out = model(batch, generator=torch.Generator().manual_seed(0))
+    terms = fim_loss(out, batch, config)
+    assert float(terms.reg_proposal) > 0  # still computed and logged
+    torch.testing.assert_close(terms.total, terms.irl + terms.reg_refined)
+    # the refined trajectories start from the detached means: no regression gradient reaches the proposal head
+    # through its positions, only through the mode features of the refinement
+    grads = torch.autograd.grad(terms.reg_refined, out.proposals, retain_graph=True, allow_unused=True)[0]
+    assert grads is None or float(grads.abs().sum()) == 0.0
+    with pytest.raises(ValueError, match=">= 0"):
+        LossConfig(mean_weight=-1.0)

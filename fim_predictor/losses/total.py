@@ -23,8 +23,8 @@ class FiMLoss:
     """Loss terms (each a scalar tensor; a zero tensor where its switch is off).
 
     Attributes:
-        total: ``irl + a * ogm + b * (reg_proposal + w * reg_all + reg_refined) + c * cls``
-            (``w = loss.proposal_weight``).
+        total: ``irl + a * ogm + b * (m * reg_proposal + w * reg_all + reg_refined) + c * cls``
+            (``m = loss.mean_weight``, ``w = loss.proposal_weight``).
         irl: MaxEnt IRL NLL (mean over scenes; per cell when ``qirl.normalize_irl``).
         ogm: Focal BCE of the occupancy logits.
         reg_proposal: WTA Huber of the K proposals (the cluster means).
@@ -104,7 +104,7 @@ def fim_loss(output: FiMOutput, batch: Batch, config: FiMConfig) -> FiMLoss:
             gamma=lc.focal_gamma,
             normalization=lc.focal_normalization,
         )
-    reg = reg_proposal + lc.proposal_weight * reg_all + reg_refined
+    reg = lc.mean_weight * reg_proposal + lc.proposal_weight * reg_all + reg_refined
     total = irl + lc.ogm_weight * ogm + lc.reg_weight * reg + lc.cls_weight * cls
     return FiMLoss(
         total=total, irl=irl, ogm=ogm, reg_proposal=reg_proposal, reg_all=reg_all, reg_refined=reg_refined, cls=cls

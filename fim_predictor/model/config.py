@@ -207,6 +207,9 @@ class DecoderConfig:
             checkpoints made before it.
         refinement: Refine the K proposals (trajectory queries + mode decoder + offsets); off: ``Y = proposals``.
         refine_layers: DETR-like cross-attention layers of the trajectory queries over the context.
+        refine_pose_bias: The refinement's cross-attention is biased by the pose of each query token's trajectory
+            point relative to each context token (:class:`~fim_predictor.model.refinement.TrajectoryQueries`), so
+            each mode attends to the lanes and agents near where it goes; off in checkpoints made before it.
         member_weights: The refinement starts each mode from a learned weighting of its cluster's proposals
             (:class:`~fim_predictor.model.member_weights.MemberWeights`; equal weights = the K-means mean) instead
             of the plain mean, and adds its offsets to that.
@@ -265,6 +268,7 @@ class DecoderConfig:
     relative_scores: bool = True
     refinement: bool = True
     refine_layers: int = 1
+    refine_pose_bias: bool = False
     member_weights: bool = False
     proposal_context_attention: bool = True
     kmeans_iterations: int = 10
@@ -313,6 +317,11 @@ class LossConfig:
     Attributes:
         ogm_weight: ``a`` (1.0).
         reg_weight: ``b`` (1.0, LaneGCN; applied to proposal and refined regression each).
+        mean_weight: Weight of the winner-takes-all Huber of the K proposals, the cluster means (``reg_proposal``;
+            1.0). With 0 only the ``L`` proposals (``proposal_weight``) and the refined trajectories are
+            regressed: the means stay plain averages of their clusters, and moving them onto the truth is the
+            refinement's job alone (with both supervised on the same target the refinement's offsets learned
+            nothing, ``benchmarks/refinement_gain.py``).
         cls_weight: ``c`` (1.0, LaneGCN).
         winner: Winner-takes-all rule: ``"fde"`` (smallest endpoint error at the last valid step, LaneGCN; agrees
             with the minFDE-based metrics) or ``"ade"`` (smallest mean error over valid steps, QCNet).
@@ -345,6 +354,7 @@ class LossConfig:
 
     ogm_weight: float = 1.0
     reg_weight: float = 1.0
+    mean_weight: float = 1.0
     cls_weight: float = 1.0
     winner: Literal["fde", "ade"] = "fde"
     huber_beta: float = 1.0
@@ -373,6 +383,7 @@ class LossConfig:
             min(
                 self.ogm_weight,
                 self.reg_weight,
+                self.mean_weight,
                 self.cls_weight,
                 self.cls_ce_weight,
                 self.proposal_weight,

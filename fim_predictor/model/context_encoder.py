@@ -47,18 +47,29 @@ def lane_poses(features: torch.Tensor) -> torch.Tensor:
 
 
 def relative_pose_features(poses: torch.Tensor, scale: float) -> torch.Tensor:
-    """``[B, N, N, 5]`` relative pose features of every token pair ``(i, j)``.
+    """``[B, N, N, 5]`` relative pose features of every token pair ``(i, j)`` (:func:`cross_pose_features`)."""
+    return cross_pose_features(poses, poses, scale)
+
+
+def cross_pose_features(query_poses: torch.Tensor, key_poses: torch.Tensor, scale: float) -> torch.Tensor:
+    """``[B, Q, N, 5]`` pose features of every key ``j`` relative to every query ``i``.
 
     ``j``'s position in ``i``'s frame and their distance (all divided by ``scale``), cos and sin of the heading
     difference ``h_j - h_i``.
+
+    Args:
+        query_poses: ``[B, Q, 3]`` (x, y, heading).
+        key_poses: ``[B, N, 3]`` (x, y, heading).
+        scale: Metres that divide the positions and distances.
     """
-    x, y, h = poses.unbind(-1)  # [B, N] each
-    dx = x[:, None, :] - x[:, :, None]  # [B, N, N]
-    dy = y[:, None, :] - y[:, :, None]  # [B, N, N]
-    c, s = torch.cos(h)[:, :, None], torch.sin(h)[:, :, None]  # [B, N, 1]
-    lx, ly = c * dx + s * dy, -s * dx + c * dy  # [B, N, N]
-    dist = torch.sqrt(dx * dx + dy * dy + 1e-9)  # [B, N, N]
-    dh = h[:, None, :] - h[:, :, None]  # [B, N, N]
+    qx, qy, qh = query_poses.unbind(-1)  # [B, Q] each
+    kx, ky, kh = key_poses.unbind(-1)  # [B, N] each
+    dx = kx[:, None, :] - qx[:, :, None]  # [B, Q, N]
+    dy = ky[:, None, :] - qy[:, :, None]  # [B, Q, N]
+    c, s = torch.cos(qh)[:, :, None], torch.sin(qh)[:, :, None]  # [B, Q, 1]
+    lx, ly = c * dx + s * dy, -s * dx + c * dy  # [B, Q, N]
+    dist = torch.sqrt(dx * dx + dy * dy + 1e-9)  # [B, Q, N]
+    dh = kh[:, None, :] - qh[:, :, None]  # [B, Q, N]
     return torch.stack([lx / scale, ly / scale, dist / scale, torch.cos(dh), torch.sin(dh)], dim=-1)
 
 

@@ -150,6 +150,9 @@ class FiMModel(nn.Module):
                 future_steps=config.future_steps,
                 token_stride=dec.token_stride,
                 layers=dec.refine_layers,
+                pose_bias=dec.refine_pose_bias,
+                rpe_hidden=enc.rpe_hidden,
+                distance_scale=enc.rpe_distance_scale,
                 **attention,
             )
             self.mode_decoder = ModeDecoder(
