@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import errno
 
 import pytest
@@ -270,29 +271,23 @@ def test_the_shipped_checkpoint_dict_migrates_to_the_same_model() -> None:
         pytest.skip("no shipped checkpoint")
     payload = _stored_payload(ckpt.DEFAULT_CHECKPOINT)
     stored = payload["config"]
-    assert "config_layout" not in payload and stored["decoder"]["num_proposal_queries"] == 32  # layout 1
-    migrated = ckpt.migrate_config_dict(stored)
-    assert stored["decoder"]["num_proposal_queries"] == 32  # the stored dict is not changed
+    layout = int(payload.get("config_layout", 1))
+    before = copy.deepcopy(stored)
+    migrated = ckpt.migrate_config_dict(stored, layout)
+    assert stored == before  # the stored dict is not changed
     config = model_config_from_dict(migrated)
     assert config == load_checkpoint(ckpt.DEFAULT_CHECKPOINT).config
-    assert config.decoder.num_proposal_queries is None and config.num_proposal_queries == 32
-    # the same config as one that keeps the stored number: config_diff compares it resolved
-    kept = model_config_from_dict({**migrated, "decoder": {**migrated["decoder"], "num_proposal_queries": 32}})
-    assert ckpt.config_diff(config, kept) == [] and config.sample_config() == kept.sample_config()
-    assert config.grid.spec == config.sample_config().grid and config.demo_future_steps == 30
-    # ... and the same predictions
+    assert config.grid.spec == config.sample_config().grid and config.data_preset == "highway"
+    # ... and the same predictions as a model built from it by hand
     from fim_env.envs.sources import load_default_scene
     from fim_predictor.data.dataset import collate_samples
     from fim_predictor.inference import scene_sample
 
     scene = load_default_scene()
     batch = collate_samples([scene_sample(scene, int(t), config.sample_config())[0] for t in scene.target_indices[:2]])
-    outs = []
-    for cfg in (config, kept):
-        model = FiMModel(cfg).eval()
-        model.load_state_dict(payload["model_state"])
-        outs.append(model(batch, generator=torch.Generator().manual_seed(0)))
-    assert torch.equal(outs[0].trajectories, outs[1].trajectories)
-    assert torch.equal(outs[0].probabilities, outs[1].probabilities)
+    model = FiMModel(config).eval()
+    model.load_state_dict(payload["model_state"])
+    by_hand = model(batch, generator=torch.Generator().manual_seed(0))
     shipped = load_model(ckpt.DEFAULT_CHECKPOINT)(batch, generator=torch.Generator().manual_seed(0))
-    assert torch.equal(shipped.trajectories, outs[0].trajectories)
+    assert torch.equal(shipped.trajectories, by_hand.trajectories)
+    assert torch.equal(shipped.probabilities, by_hand.probabilities)

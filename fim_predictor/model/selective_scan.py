@@ -191,9 +191,12 @@ class _ChunkedSelectiveScan(torch.autograd.Function):
             q[:, 1:].mul_(h[:, :-1])
             q[:, 1:].mul_(gh[:, 1:])
             q[:, 0].zero_()
-            gA.add_(torch.einsum("ken,ke->en", q.view(k, ED, N), db.reshape(k, ED)))  # gA: (ED, N), sum_k q delta
             torch.mul(q, A, out=gh)  # gh: (b, L, ED, N), reused for q A
             gdA = torch.mv(gh.view(k * ED, N), ones_n)  # gdA: (b*L*ED,), sum_n q A
+            # gA = sum_k q delta: scaled in place and summed over the leading dim (an einsum "ken,ke->en" became a
+            # batched matmul over ED with strided operands, 5x slower on CPU)
+            q.mul_(db.unsqueeze(-1))  # q: (b, L, ED, N), = q delta
+            gA.add_(q.view(k, ED * N).sum(0).view(ED, N))  # gA: (ED, N)
             torch.addcmul(gb * D, gdx, db, out=gx[sl])  # gx: (b, L, ED)
             torch.addcmul(gdA.view(nb, L, ED), gdx, xb, out=gdelta[sl])  # gdelta: (b, L, ED)
         gD = (gy * x).sum((0, 1))  # gD: (ED,)
