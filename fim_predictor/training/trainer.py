@@ -133,8 +133,11 @@ def _optimizer(model: nn.Module, optim: dict[str, Any]) -> torch.optim.AdamW:
     decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
     plain = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
     groups = [{"params": decay, "weight_decay": optim["weight_decay"]}, {"params": plain, "weight_decay": 0.0}]
-    # foreach: one multi-tensor update instead of a Python loop over ~200 small tensors (CPU default: the loop)
-    return torch.optim.AdamW(groups, lr=optim["lr"], betas=tuple(optim["betas"]), foreach=True)
+    # fused: one kernel over all ~365 tensors, about 4x faster than foreach's multi-tensor ops on CPU (19 -> 5 ms per
+    # step for the highway model, benchmarks/RESULTS.md); foreach where torch has no fused kernel for the device
+    fused = all(p.device.type in ("cpu", "cuda") for p in decay + plain)
+    kind = {"fused": True} if fused else {"foreach": True}
+    return torch.optim.AdamW(groups, lr=optim["lr"], betas=tuple(optim["betas"]), **kind)
 
 
 class _Run:
