@@ -1,8 +1,10 @@
 # The small FiM of benchmarks/accuracy_nuscenes.py on real nuScenes windows (2 Hz: 4 past + current / 12 future
-# keyframes, 25 x 25 grid of 2 m, K = 10 scored at K = 5 and 10). The architecture is the shipped highway-env
-# model's (configs/highway_pretrained.yaml: hidden 64, 2 context layers, Bi-Mamba x2, cv_anchor) so that a
-# fine-tuning run can take every weight whose shape does not depend on the grid or the horizon from
-# fim_predictor/assets/fim_highway.pt. The benchmark writes the train / evaluation shards (split by scene) and
+# keyframes, 25 x 25 grid of 2 m, K = 10 scored at K = 5 and 10). The architecture is that of the highway-env
+# model shipped until 2026-12-21 (hidden 64, 2 context layers, Bi-Mamba x2, cv_anchor), so that a fine-tuning run
+# could take every weight whose shape does not depend on the grid or the horizon from it; the figures in
+# benchmarks/RESULTS.md were fine-tuned from that file (git show 5d8fcc8:fim_predictor/assets/fim_highway.pt). From
+# the file shipped now a fine-tuning run takes 88.8 % of the values; those runs have not been made. The benchmark
+# writes the train / evaluation shards (split by scene) and
 # sets data.train, data.val, train.seed and, for fine-tuning, train.init_from; by hand:
 #   python -m fim_predictor.data build --source scenarionet --targets all --out data/ns_train --input <train scenes>
 #   python -m fim_predictor.data build --source scenarionet --targets all --out data/ns_eval --input <eval scenes>
@@ -17,7 +19,7 @@ model:
   encoder: {context_layers: 2, dropout: 0.0, input_scale: 1.0, kinematics: false}
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
-  decoder: {head: bimamba, mamba_layers: 2, anchor: cv, query_inputs: false, relative_scores: false}   # the shipped model's architecture
+  decoder: {head: bimamba, mamba_layers: 2, anchor: cv, query_inputs: false, relative_scores: false}   # the architecture shipped until 2026-12-21
 data:
   source: shards
   train: null

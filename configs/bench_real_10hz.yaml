@@ -3,10 +3,11 @@
 # INTERACTION benchmark's window, which every 10 Hz recording of the shared data can give (the shortest clip,
 # CommonRoad Lankershim, has 41 steps). Grid and horizon: the highway preset (32 x 20 cells of 4 m with the agent
 # in row 4: 110 m ahead, 18 m behind, +-40 m to the sides, planning horizon 28), which covers 3 s at freeway speed
-# (US 101); K = 6, the Waymo / INTERACTION / Argoverse convention. The architecture is the shipped highway-env
-# model's (configs/highway_pretrained.yaml: hidden 64, 2 context layers, Bi-Mamba x2, cv_anchor), so a
-# fine-tuning run takes every weight from fim_predictor/assets/fim_highway.pt whose shape does not depend on the
-# grid (the shipped model has the 32 x 32 grid of 2 m) or the horizon. The benchmark writes the train / evaluation
+# (US 101); K = 6, the Waymo / INTERACTION / Argoverse convention. The architecture is that of the highway-env
+# model shipped until 2026-12-21 (hidden 64, 2 context layers, Bi-Mamba x2, cv_anchor, 32 x 32 grid of 2 m), which
+# the figures in benchmarks/RESULTS.md were fine-tuned from (git show 5d8fcc8:fim_predictor/assets/fim_highway.pt,
+# then --init-from that file). From the file shipped now (configs/highway.yaml's model) a fine-tuning run takes
+# 95.5 % of the values (every tensor whose name and shape match); those runs have not been made. The benchmark writes the train / evaluation
 # shards and sets data.train, data.val, train.seed, train.epochs and, for fine-tuning, train.init_from:
 #   python -m fim_predictor.train --config configs/bench_real_10hz.yaml --set data.train=<train shards> \
 #       data.val=<eval shards> [--init-from fim_predictor/assets/fim_highway.pt]
@@ -21,7 +22,7 @@ model:
   encoder: {context_layers: 2, dropout: 0.0, input_scale: 1.0, kinematics: false}
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
-  decoder: {head: bimamba, mamba_layers: 2, anchor: cv, query_inputs: false, relative_scores: false}   # the shipped model's architecture
+  decoder: {head: bimamba, mamba_layers: 2, anchor: cv, query_inputs: false, relative_scores: false}   # the architecture shipped until 2026-12-21
 data:
   source: shards
   train: null

@@ -1,5 +1,6 @@
 # The nuScenes model of benchmarks/accuracy_real.py: configs/bench_nuscenes.yaml (2 Hz, 4 past keyframes + the
-# current one, 12 future = 6 s, K = 10, the shipped highway-env model's architecture) on the grid of the 10 Hz
+# current one, 12 future = 6 s, K = 10, the architecture of the highway-env model shipped until 2026-12-21, whose
+# file the figures were fine-tuned from: git show 5d8fcc8:fim_predictor/assets/fim_highway.pt) on the grid of the 10 Hz
 # datasets (configs/bench_real_10hz.yaml, the highway preset's): 32 x 20 cells of 4 m with the agent in row 4,
 # 110 m ahead, planning horizon 28 moves. The nuScenes preset's 25 x 25 cells of 2 m see 40 m ahead: 26.5 % of the
 # training and 37.5 % of the evaluation targets of the benchmark's split end their 6 s off that grid, against 0.2 %
@@ -16,7 +17,7 @@ model:
   encoder: {context_layers: 2, dropout: 0.0, input_scale: 1.0, kinematics: false}
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
-  decoder: {head: bimamba, mamba_layers: 2, anchor: cv, query_inputs: false, relative_scores: false}   # the shipped model's architecture
+  decoder: {head: bimamba, mamba_layers: 2, anchor: cv, query_inputs: false, relative_scores: false}   # the architecture shipped until 2026-12-21
 data:
   source: shards
   train: null

@@ -13,7 +13,8 @@
 # and scored on the benchmark's test split, group by group, beside the baselines:
 #   .venv/bin/python benchmarks/accuracy_highway.py --future 3s --out runs/bench_highway_3s_1200 \
 #       --stage checkpoint --checkpoint fim_predictor/assets/fim_highway.pt
-# Its metrics are in benchmarks/RESULTS.md ("The shipped checkpoint").
+# Its metrics are in benchmarks/RESULTS.md ("The shipped checkpoint, retrained"): brier-minFDE_6 1.716 on the 5,591
+# test windows against 2.278 for the 6-mode lane heuristic, ahead of it on every scenario type.
 out: runs/pretrained
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
