@@ -13,9 +13,9 @@
 # DDP:     torchrun --nproc_per_node 2 -m fim_predictor.train --config configs/highway.yaml --out runs/highway
 # A small model for 2 CPU cores (hidden 64, fewer rollouts, Bi-Mamba x2); drop the model overrides for the paper's
 # full size (hidden 128, Bi-Mamba x4).
-# Quickstart budget: as written (600 / 100 scenes, 15 epochs = 570 steps of 16 samples) it trains for about 7 minutes
-# at the 23 samples/s benchmarks/train_speed.py measures on 2 CPU cores, plus generating the scenes (not timed end to
-# end on a quiet machine); its figures are in README.md and benchmarks/RESULTS.md (summary.json's "cv/" keys: constant
+# Quickstart budget: as written (600 / 100 scenes, 15 epochs = 570 steps of 16 samples) it trained in 174 s on the
+# 2-core AMD EPYC with nothing else running (2026-12-21; 692 s with the cores shared), plus generating the scenes; its
+# figures are in README.md and benchmarks/RESULTS.md (summary.json's "cv/" keys: constant
 # velocity on the same val scenes). 600 scenes for 15 epochs beat 300 for 30 at the same number of steps
 # (benchmarks/RESULTS.md, "The forecasting fix").
 out: runs/highway
