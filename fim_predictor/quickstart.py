@@ -1,11 +1,12 @@
 """``fim quickstart``: train a small FiM on fresh highway-env scenes, evaluate it against constant velocity, draw it.
 
-The main job of the README. It trains with ``configs/highway.yaml`` (600 / 100 generated scenes, 15 epochs: about
-3 minutes of training on 2 quiet CPU cores, longer on shared ones, plus generating the scenes), fits the temperature of the best checkpoint's
-probabilities on the held-out validation scenes (``fim calibrate``, :mod:`fim_predictor.temperature`), evaluates it
-on the same scenes beside the constant-velocity baseline (``eval.json``, the table printed), and draws predictions
-for new scenes that neither split contains (``pictures/*.png``). Everything lands in ``--out`` (default
-``runs/quickstart``); rerunning the same command resumes an interrupted run.
+The main job of the README. It trains with ``configs/highway.yaml`` (600 / 100 generated scenes, 15 epochs: about 3
+minutes of training on 2 quiet CPU cores, longer on shared ones, plus generating the scenes), fits the temperature
+of the best checkpoint's probabilities on the held-out validation scenes (``fim calibrate``,
+:mod:`fim_predictor.temperature`), evaluates it on the same scenes beside the constant-velocity baseline
+(``eval.json``, the table printed), and draws predictions for new scenes that neither split contains
+(``pictures/*.png``). Everything lands in ``--out`` (default ``runs/quickstart``); rerunning the same command
+resumes an interrupted run.
 """
 
 from __future__ import annotations
