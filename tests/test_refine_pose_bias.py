@@ -74,6 +74,8 @@ def test_pose_bias_changes_the_queries_only_when_on_and_moves_with_the_context()
     torch.testing.assert_close(off(proposals, features, near), off(proposals, features, far))
     assert not torch.allclose(on(proposals, features, near), on(proposals, features, far))
     assert _queries(True, layers=0).rpe is None  # nothing to bias
+    with pytest.raises(RuntimeError, match="pose_bias=True"):
+        off.pose_bias(proposals, near)
 
 
 def test_model_with_pose_bias_trains_every_parameter_and_old_configs_read_off() -> None:

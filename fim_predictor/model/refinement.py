@@ -102,8 +102,12 @@ class TrajectoryQueries(nn.Module):
         Args:
             proposals: ``[B, K, Tf, 2]`` in the target frame.
             context: Encoded scene (its ``poses [B, N, 3]``).
+
+        Raises:
+            RuntimeError: If the module was built without ``pose_bias`` (or with no layers).
         """
-        assert self.rpe is not None
+        if self.rpe is None:
+            raise RuntimeError("TrajectoryQueries.pose_bias needs pose_bias=True and at least one layer")
         b, k, _, _ = proposals.shape
         points = proposals[:, :, self.stride - 1 :: self.stride]  # [B, K, n, 2]
         previous = torch.cat([torch.zeros_like(points[:, :, :1]), points[:, :, :-1]], dim=2)  # [B, K, n, 2]
