@@ -13,7 +13,8 @@
 # and scored on the benchmark's test split, group by group, beside the baselines:
 #   .venv/bin/python benchmarks/accuracy_highway.py --future 3s --out runs/bench_highway_3s_1200 \
 #       --stage checkpoint --checkpoint fim_predictor/assets/fim_highway.pt
-# Its metrics are in benchmarks/RESULTS.md ("The shipped checkpoint, retrained"): brier-minFDE_6 1.716 on the 5,591
+# The shipped file was trained on the code of 12f932a; later code rounds differently (the selective scan's backward,
+# the fused AdamW), so this recipe now trains another model of the same kind. Its metrics are in benchmarks/RESULTS.md ("The shipped checkpoint, retrained"): brier-minFDE_6 1.716 on the 5,591
 # test windows against 2.278 for the 6-mode lane heuristic, ahead of it on every scenario type.
 out: runs/pretrained
 model:
