@@ -129,7 +129,7 @@ def test_mean_weight_zero_leaves_the_cluster_means_unregressed() -> None:
     model = FiMModel(config)
     out = model(batch, generator=torch.Generator().manual_seed(0))
     terms = fim_loss(out, batch, config)
-    assert float(terms.reg_proposal) > 0  # still computed and logged
+    assert float(terms.reg_proposal.detach()) > 0  # still computed and logged
     torch.testing.assert_close(terms.total, terms.irl + terms.reg_refined)
     # the refined trajectories start from the detached means: no regression gradient reaches the proposal head
     # through its positions, only through the mode features of the refinement
