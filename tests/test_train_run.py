@@ -227,3 +227,28 @@ def test_existing_run_folder_needs_resume_or_overwrite(tmp_path, cache, capsys) 
     capsys.readouterr()
     assert train_main(["--config", cfg, "--out", str(tmp_path / "file")]) == 2
     assert "is a file" in capsys.readouterr().err
+
+
+def test_optimizer_is_fused_where_torch_has_the_kernel_and_matches_foreach() -> None:
+    from fim_predictor.training.trainer import _optimizer
+
+    optim = {"lr": 1e-2, "betas": [0.9, 0.999], "weight_decay": 0.01}
+    torch.manual_seed(0)
+    a, b = torch.nn.Linear(4, 3), torch.nn.Linear(4, 3)
+    b.load_state_dict(a.state_dict())
+    fused = _optimizer(a, optim)
+    assert fused.defaults["fused"] is True and [g["weight_decay"] for g in fused.param_groups] == [0.01, 0.0]
+    reference = torch.optim.AdamW(
+        [{"params": [b.weight], "weight_decay": 0.01}, {"params": [b.bias], "weight_decay": 0.0}],
+        lr=1e-2,
+        betas=(0.9, 0.999),
+        foreach=True,
+    )
+    x = torch.randn(8, 4, generator=torch.Generator().manual_seed(1))
+    for _ in range(5):
+        for model, opt in ((a, fused), (b, reference)):
+            opt.zero_grad()
+            model(x).square().sum().backward()
+            opt.step()
+    torch.testing.assert_close(a.weight, b.weight, rtol=1e-5, atol=1e-6)  # the same update, other rounding
+    torch.testing.assert_close(a.bias, b.bias, rtol=1e-5, atol=1e-6)
