@@ -173,6 +173,26 @@ def test_spawned_vehicles_are_randomised_and_maneuvers_happen():
     assert any(focal_lane_changed(s) for s in highway)
 
 
+def _mean_speed(scenes) -> float:
+    speeds = [np.linalg.norm(s.velocities[s.valid], axis=-1) for s in scenes]
+    return float(np.concatenate(speeds).mean())
+
+
+def test_traffic_speed_factor_slows_the_whole_episode():
+    base = generate_scene_list(small_config("highway-v0"), seed=4, num_episodes=1)
+    same = generate_scene_list(small_config("highway-v0", traffic_speed_factor=(1.0, 1.0)), seed=4, num_episodes=1)
+    np.testing.assert_array_equal(same[0].positions, base[0].positions)  # the default draws nothing
+    assert base[0].metadata["traffic_speed_factor"] == 1.0
+    slow = generate_scene_list(small_config("highway-v0", traffic_speed_factor=(0.4, 0.5)), seed=4, num_episodes=1)
+    factor = slow[0].metadata["traffic_speed_factor"]
+    assert 0.4 <= factor <= 0.5
+    assert all(s.metadata["traffic_speed_factor"] == factor for s in slow), "one factor per episode"
+    ratio = _mean_speed(slow) / _mean_speed(base)
+    assert 0.3 < ratio < 0.65, ratio  # speeds and target speeds both scaled: the traffic stays slow
+    again = generate_scene_list(small_config("highway-v0", traffic_speed_factor=(0.4, 0.5)), seed=4, num_episodes=1)
+    np.testing.assert_array_equal(again[0].positions, slow[0].positions)
+
+
 def test_mirror_y_flips_the_frame():
     a = generate_scene_list(small_config("merge-v0", mirror_y=False), seed=0, num_episodes=1)[0]
     b = generate_scene_list(small_config("merge-v0"), seed=0, num_episodes=1)[0]
@@ -193,6 +213,8 @@ def test_mirror_y_flips_the_frame():
         ({"record_hz": 0}, "record_hz"),
         ({"episode_seconds": 3.0}, "longer than an episode"),
         ({"initial_speed_factor": (1.2, 0.8)}, "low <= high"),
+        ({"traffic_speed_factor": (0.0, 0.5)}, "traffic_speed_factor must lie above 0"),
+        ({"traffic_speed_factor": (0.9, 0.5)}, "low <= high"),
     ],
 )
 def test_bad_config_is_rejected(kwargs, message):

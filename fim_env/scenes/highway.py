@@ -295,6 +295,7 @@ def _episode_scenes(env: Any, config: HighwayConfig, seed: int, episode: int) ->
                     "window_index": w,
                     "episode_steps": (int(start), int(stop)),
                     "env_config": dict(sampled),
+                    "traffic_speed_factor": assigner.traffic_speed,
                     "driver_kinds": tuple(str(k) for k in kinds[agents]),
                     "lane_ids": lane_ids,
                     "lane_index": rec.lanes[agents, start:stop].copy(),

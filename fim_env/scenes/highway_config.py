@@ -182,6 +182,12 @@ class HighwayConfig:
         env_ranges: Per-episode ranges of highway-env config keys (traffic density, vehicle counts, ...);
             ``None`` takes the family default, keys the env does not know are ignored.
         initial_speed_factor: Range of a per-vehicle factor on the initial speed at reset (and at spawn).
+        traffic_speed_factor: Range of a per-episode factor on the speed and the target speed of every IDM
+            vehicle of the episode (spawned ones too), drawn once per episode. ``(1, 1)`` (the default) keeps
+            highway-env's traffic and draws nothing, so the scenes of existing seeds stay the same. Below 1 the
+            whole road drives slowly, as in congestion: highway-env's highway and merge traffic otherwise never
+            drives below about 12 m/s, and slow driving occurs only at intersections and roundabouts, where it
+            comes with turns.
         driver_mix: Fractions of driver kinds, keys of ``drivers``, summing to 1.
         drivers: The driver kinds.
         min_focal_distance: The focal agent travels at least this far [m] in its window.
@@ -208,6 +214,7 @@ class HighwayConfig:
     window_stride_seconds: float = 1.0
     env_ranges: Mapping[str, Range] | None = None
     initial_speed_factor: Range = (0.85, 1.15)
+    traffic_speed_factor: Range = (1.0, 1.0)
     driver_mix: Mapping[str, float] = field(default_factory=_default_mix)
     drivers: Mapping[str, DriverProfile] = field(default_factory=_default_drivers)
     min_focal_distance: float = 2.0
@@ -308,7 +315,14 @@ class HighwayConfig:
         if not 0.0 <= self.maneuver_focal_prob <= 1.0:
             raise ValueError(f"HighwayConfig.maneuver_focal_prob must lie in [0, 1], got {self.maneuver_focal_prob!r}")
         self._validate_mix()
-        ranges = {"initial_speed_factor": self.initial_speed_factor, **self.resolved_env_ranges()}
+        low_traffic = self.traffic_speed_factor[0]
+        if not (isinstance(low_traffic, int | float) and math.isfinite(low_traffic) and low_traffic > 0):
+            raise ValueError(f"HighwayConfig.traffic_speed_factor must lie above 0, got {self.traffic_speed_factor!r}")
+        ranges = {
+            "initial_speed_factor": self.initial_speed_factor,
+            "traffic_speed_factor": self.traffic_speed_factor,
+            **self.resolved_env_ranges(),
+        }
         for kind, profile in self.drivers.items():
             ranges.update({f"drivers[{kind!r}].{k}": v for k, v in profile.parameter_ranges().items()})
             ranges[f"drivers[{kind!r}].target_speed_factor"] = profile.target_speed_factor

@@ -71,6 +71,10 @@ class DriverAssigner:
         self._p /= self._p.sum()
         self._profiles = dict(config.drivers)
         self._speed_factor = config.initial_speed_factor
+        low, high = (float(v) for v in config.traffic_speed_factor)
+        # Drawn only for a real range, so that configs without one keep their random streams (and scenes).
+        self.traffic_speed = float(rng.uniform(low, high)) if high > low else low
+        """This episode's factor on every IDM vehicle's speed and target speed (``traffic_speed_factor``)."""
         self._idm = _idm_class()
         self.kind_of: dict[int, str] = {}
         """Driver kind by ``id(vehicle)`` of the vehicles seen."""
@@ -94,9 +98,10 @@ class DriverAssigner:
             setattr(vehicle, name, float(self._rng.uniform(low, high)))
         if jitter_speed:
             vehicle.speed = float(vehicle.speed * self._rng.uniform(*self._speed_factor))
+        vehicle.speed = float(vehicle.speed * self.traffic_speed)
         target = getattr(vehicle, "target_speed", None)
         if target is not None:
-            vehicle.target_speed = float(target * self._rng.uniform(*profile.target_speed_factor))
+            vehicle.target_speed = float(target * self._rng.uniform(*profile.target_speed_factor) * self.traffic_speed)
         # Desynchronise the MOBIL decision clocks (highway-env derives them from the position).
         vehicle.timer = float(self._rng.uniform(0.0, vehicle.LANE_CHANGE_DELAY))
         self.kind_of[key] = kind
