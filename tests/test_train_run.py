@@ -17,8 +17,9 @@ from test_model_support import one_torch_thread  # noqa: F401 (autouse fixture)
 from test_train_config import REPO, tiny_yaml
 
 from fim_predictor.checkpoint import CheckpointError, load_checkpoint, load_model
+from fim_predictor.data.dataset import ShardDataset
 from fim_predictor.model.fim import FiMModel
-from fim_predictor.training import EmptySplitError, NonFiniteLossError, load_config, train
+from fim_predictor.training import ConfigError, EmptySplitError, NonFiniteLossError, load_config, train
 from fim_predictor.training.logs import read_csv
 from fim_predictor.training.trainer import LOSS_TERMS
 
@@ -157,6 +158,30 @@ def test_empty_splits_are_named(tmp_path, cache) -> None:
     (empty / "index.json").write_text(json.dumps(index))
     cfg = _config(tmp_path, cache, "data.source=shards", f"data.train={empty}", f"data.val={cache / 'val'}")
     with pytest.raises(EmptySplitError, match=r"data split 'train' \(.*empty\) is empty"):
+        train(cfg)
+
+
+def test_train_reads_a_list_of_shard_folders(tmp_path, cache) -> None:
+    folders = json.dumps([str(cache / "train"), str(cache / "val")])
+    cfg = _config(tmp_path, cache, "data.source=shards", f"data.train={folders}", f"data.val={cache / 'val'}")
+    cfg["train"]["max_steps"] = 2
+    result = train(cfg)
+    one = len(ShardDataset(cache / "train")) + len(ShardDataset(cache / "val"))
+    assert result.train_samples == one, "the folders' samples, concatenated"
+    with pytest.raises(ConfigError, match="needs data.train"):
+        _config(tmp_path, cache, "data.source=shards", "data.train=[]", f"data.val={cache / 'val'}")
+    with pytest.raises(ConfigError, match="a folder or a list of folders"):
+        _config(tmp_path, cache, "data.source=shards", "data.train=[1]", f"data.val={cache / 'val'}")
+    other = tmp_path / "other"
+    (other / "shards").mkdir(parents=True)
+    index = json.loads((cache / "val" / "index.json").read_text())
+    index["sample_config"]["lane_radius"] = float(index["sample_config"]["lane_radius"]) + 1.0
+    (other / "index.json").write_text(json.dumps(index))
+    for shard in (cache / "val" / "shards").iterdir():
+        (other / "shards" / shard.name).symlink_to(shard)
+    folders = json.dumps([str(cache / "train"), str(other)])
+    cfg = _config(tmp_path, cache, "data.source=shards", f"data.train={folders}", f"data.val={cache / 'val'}", name="b")
+    with pytest.raises(ValueError, match=r"other\) built with other sample settings|other.*other sample settings"):
         train(cfg)
 
 

@@ -185,9 +185,8 @@ class HighwayConfig:
         traffic_speed_factor: Range of a per-episode factor on the speed and the target speed of every IDM
             vehicle of the episode (spawned ones too), drawn once per episode. ``(1, 1)`` (the default) keeps
             highway-env's traffic and draws nothing, so the scenes of existing seeds stay the same. Below 1 the
-            whole road drives slowly, as in congestion: highway-env's highway and merge traffic otherwise never
-            drives below about 12 m/s, and slow driving occurs only at intersections and roundabouts, where it
-            comes with turns.
+            whole road drives slowly, as in congestion: otherwise only 4% of the accuracy corpus's highway and merge
+            windows are below 12 m/s, and slow driving comes mostly at intersections and roundabouts, with turns.
         driver_mix: Fractions of driver kinds, keys of ``drivers``, summing to 1.
         drivers: The driver kinds.
         min_focal_distance: The focal agent travels at least this far [m] in its window.

@@ -41,7 +41,7 @@ DEFAULTS: dict[str, Any] = {
     "model": {"preset": "highway"},
     "data": {
         "source": "highway",  # highway | shards
-        "train": None,  # shards: folder made by `python -m fim_predictor.data build` (train split)
+        "train": None,  # shards: folder made by `python -m fim_predictor.data build` (train split), or a list of them
         "val": None,  # shards: the validation split's folder
         "cache_shards": 64,  # shards kept in memory per process (samples are shuffled within such blocks)
         "sample": {},  # SampleConfig overrides the model does not fix (max_agents, max_lanes, radii, ...)
@@ -260,6 +260,12 @@ def resolve(config: dict[str, Any]) -> dict[str, Any]:
         for split in ("train", "val"):
             if not config["data"][split]:
                 raise ConfigError(f"data.source=shards needs data.{split} (a folder built by fim_predictor.data)")
+        from fim_predictor.training.data import train_roots
+
+        try:
+            train_roots(config["data"]["train"])
+        except ValueError as error:
+            raise ConfigError(str(error)) from error
     return config
 
 

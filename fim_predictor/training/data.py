@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Subset
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Subset
 
 from fim_env.errors import FiMDataError
 from fim_env.sample import SampleConfig
@@ -80,10 +80,14 @@ def prepare_splits(
     """
     config = sample_config_for(model, data)
     if data["source"] == "shards":
-        train = _open_split("train", Path(data["train"]), model, data["cache_shards"])
+        roots = train_roots(data["train"])
+        parts = [_open_split("train", root, model, data["cache_shards"]) for root in roots]
+        _check_same_samples(parts, roots)
+        train: Dataset = parts[0] if len(parts) == 1 else ConcatDataset(parts)
         val = _open_split("val", Path(data["val"]), model, data["cache_shards"])
-        groups = [int(s["samples"]) for s in train.index["shards"]]
-        return Splits(train, val, groups, {"train": str(data["train"]), "val": str(data["val"])})
+        groups = [int(s["samples"]) for part in parts for s in part.index["shards"]]  # shards, in ConcatDataset order
+        describe = {"train": str(roots[0]) if len(roots) == 1 else [str(r) for r in roots], "val": str(data["val"])}
+        return Splits(train, val, groups, describe)
     hw = data["highway"]
     cache = Path(hw["cache"]) if hw["cache"] else out / "data"
     splits: dict[str, Dataset] = {}
@@ -119,6 +123,28 @@ def _spread(available: int, wanted: int) -> np.ndarray:
     if available <= wanted:
         return np.arange(available)
     return np.unique(np.linspace(0, available - 1, wanted).round().astype(np.int64))
+
+
+def train_roots(value: str | Sequence[str]) -> list[Path]:
+    """``data.train`` as folders: one folder, or a list of folders read as one split (their shards concatenated).
+
+    Raises:
+        ValueError: If the list is empty or holds anything but folder names.
+    """
+    items = [value] if isinstance(value, str | Path) else list(value)
+    if not items or not all(isinstance(item, str | Path) and str(item) for item in items):
+        raise ValueError(f"data.train must be a folder or a list of folders built by fim_predictor.data, got {value!r}")
+    return [Path(item) for item in items]
+
+
+def _check_same_samples(parts: list[ShardDataset], roots: list[Path]) -> None:
+    """Folders read as one split must hold samples made with the same sample settings."""
+    for part, root in zip(parts[1:], roots[1:], strict=True):
+        if part.config != parts[0].config:
+            raise ValueError(
+                f"data split 'train' ({root}): built with other sample settings than {roots[0]} "
+                "(every folder of data.train must be built with the same ones)"
+            )
 
 
 def _open_split(split: str, root: Path, model: FiMConfig, cache_shards: int) -> ShardDataset:
