@@ -86,6 +86,16 @@ def test_recipe_and_source_options(tmp_path):
         bench.grt_sample_config(bench.load_recipe(bad), "L")
 
 
+def test_speed_randomised_recipe_slows_every_type():
+    recipe = bench.load_recipe(bench.ROOT / "configs" / "bench_highway_speeds.yaml")
+    opts = recipe.options["train"]
+    for env_id in opts.env_ids:
+        assert tuple(highway_config(opts, env_id, opts.episode_seconds).traffic_speed_factor) == (0.3, 1.0)
+    benchmark = bench.load_recipe(bench.ROOT / "configs" / "bench_highway_3s.yaml").options["train"]
+    assert benchmark.env_ids == opts.env_ids and benchmark.seed != opts.seed
+    assert highway_config(benchmark, "highway-v0", 30.0).traffic_speed_factor == (1.0, 1.0)
+
+
 def test_build_view_baselines_and_tables(corpus, tmp_path):
     recipe, summaries = corpus
     test = ShardDataset(bench.split_dir(recipe, "test"))
