@@ -1,21 +1,33 @@
 # The recipe of the shipped pretrained checkpoint (fim_predictor/assets/fim_highway.pt): the model of
-# configs/highway.yaml trained on the first 1,200 training episodes of the highway-env accuracy benchmark's corpus
-# (configs/bench_highway_3s.yaml: highway / merge / roundabout / intersection, mixed drivers, 2 s history + 3 s
-# future at 10 Hz; its val and test splits have their own seed streams, so the test split stays held out).
+# configs/highway.yaml with decoder.member_weights on (the refinement starts from a learned weighting of each
+# cluster's proposals; at this scale it refines, on the quickstart's budget it did not pay, benchmarks/RESULTS.md),
+# trained on two folders read as one split:
+# - the first 1,200 training episodes of the highway-env accuracy benchmark's corpus (configs/bench_highway_3s.yaml:
+#   highway / merge / roundabout / intersection, mixed drivers, 2 s history + 3 s future at 10 Hz; its val and test
+#   splits have their own seed streams, so the test split stays held out): 42,715 windows;
+# - 240 episodes of the same four types with each episode's traffic slowed by a factor in [0.3, 1]
+#   (configs/bench_highway_speeds.yaml, own seeds): 9,757 windows. Without them the model took slow traffic on a
+#   straight multi-lane road for turning traffic and lost on highway exits, a type it never saw.
 #   .venv/bin/python benchmarks/accuracy_highway.py --future 3s --stage build --build-limit 1200 \
 #       --out runs/bench_highway_3s_1200
+#   .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_speeds.yaml --stage build \
+#       --splits train
 #   .venv/bin/python -m fim_predictor.train --config configs/highway_pretrained.yaml --resume auto
-# then the probabilities' temperature is fitted on the validation split and the weights (no optimiser state) are
-# exported:
+# then the probabilities' temperature is fitted on the benchmark's validation split and the weights (no optimiser
+# state) are exported:
 #   .venv/bin/fim calibrate --checkpoint runs/pretrained/best.pt --data runs/bench_highway_3s_1200/val \
 #       --out runs/pretrained/calibrated.pt
 #   .venv/bin/python -m fim_predictor.export runs/pretrained/calibrated.pt fim_predictor/assets/fim_highway.pt
-# and scored on the benchmark's test split, group by group, beside the baselines:
+# and scored on the benchmark's test split and on the types it never saw, group by group, beside the baselines:
 #   .venv/bin/python benchmarks/accuracy_highway.py --future 3s --out runs/bench_highway_3s_1200 \
 #       --stage checkpoint --checkpoint fim_predictor/assets/fim_highway.pt
-# The shipped file was trained on the code of 12f932a; later code rounds differently (the selective scan's backward,
-# the fused AdamW), so this recipe now trains another model of the same kind. Its metrics are in benchmarks/RESULTS.md ("The shipped checkpoint, retrained"): brier-minFDE_6 1.716 on the 5,591
-# test windows against 2.278 for the 6-mode lane heuristic, ahead of it on every scenario type.
+#   .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_unseen.yaml --stage build --splits test
+#   .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_unseen.yaml --stage checkpoint \
+#       --checkpoint fim_predictor/assets/fim_highway.pt
+# Training took 3,294 s on one thread of the 2-core AMD EPYC (2026-12-23, code of 623f4d2, the other core training
+# another run). Metrics in benchmarks/RESULTS.md ("The shipped checkpoint, trained with slow traffic"):
+# brier-minFDE_6 1.723 on the 5,591 test windows against 2.278 for the 6-mode lane heuristic, ahead of it on every
+# scenario type, and ahead of it on each of the three unseen types.
 out: runs/pretrained
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
@@ -24,10 +36,10 @@ model:
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
   decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3, anchor: blend, grt_query: true,
-            lane_anchor: true, lane_scores: true}
+            lane_anchor: true, lane_scores: true, member_weights: true}
 data:
   source: shards
-  train: runs/bench_highway_3s_1200/train
+  train: [runs/bench_highway_3s_1200/train, runs/bench_highway_speeds/train]
   val: runs/bench_highway_3s_1200/val
   sample: {max_agents: 16, max_lanes: 48}
 optim:
@@ -40,6 +52,7 @@ optim:
   ema_decay: 0.98
 train:
   epochs: 2
+  max_steps: 5340           # the steps of 2 epochs of the benchmark's 42,715 windows (1.6 epochs of both folders)
   batch_size: 16
   eval_every: null          # validate at the end of each epoch
   checkpoint_every: 500

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -225,3 +226,21 @@ def test_module_entry_point_help() -> None:
         [sys.executable, "-m", "fim_predictor.train", "--help"], capture_output=True, text=True, timeout=120, cwd=REPO
     )
     assert run.returncode == 0 and "--set" in run.stdout and "torchrun" in run.stdout
+
+
+def test_the_shipped_recipe_is_the_shipped_model() -> None:
+    """configs/highway_pretrained.yaml trains the architecture of the shipped file, on its two folders."""
+    from fim_predictor import checkpoint as ckpt
+    from fim_predictor.checkpoint import load_checkpoint
+
+    config = load_config(CONFIGS / "highway_pretrained.yaml")
+    assert config["data"]["train"] == ["runs/bench_highway_3s_1200/train", "runs/bench_highway_speeds/train"]
+    recipe = model_config(config)
+    assert (
+        recipe.decoder.member_weights and not model_config(load_config(CONFIGS / "highway.yaml")).decoder.member_weights
+    )
+    if ckpt.DEFAULT_CHECKPOINT is None:
+        pytest.skip("no shipped checkpoint")
+    shipped = load_checkpoint(ckpt.DEFAULT_CHECKPOINT).config
+    # The shipped file differs from the recipe only by the temperature that `fim calibrate` fitted.
+    assert dataclasses.replace(shipped, decoder=dataclasses.replace(shipped.decoder, score_temperature=1.0)) == recipe
