@@ -2,9 +2,10 @@
 # (configs/bench_highway_3s.yaml), with every episode's traffic slowed by one factor drawn from [0.3, 1.0]
 # (fim_env.scenes.highway_config.HighwayConfig.traffic_speed_factor: every IDM vehicle's speed and target speed).
 # Why: in the benchmark's corpus only 4% of highway and merge windows drive below 12 m/s; slow driving comes with the
-# turns of intersections and roundabouts. The shipped model then mistook slow traffic on a straight multi-lane road
-# (highway-env's exit-v0, a type it never saw) for turning traffic (benchmarks/RESULTS.md, "Highway exits"). Here
-# 51% of the highway windows are below 12 m/s. Its own seed streams: no episode is one of the benchmark's.
+# turns of intersections and roundabouts. The model shipped before took slow traffic on a straight multi-lane road
+# (highway-env's exit-v0, a type it never saw) for turning traffic (benchmarks/RESULTS.md, "Highway exits" under
+# "The shipped checkpoint, trained with slow traffic"). Here 51% of the highway windows are below 12 m/s. Its own
+# seed streams: no episode is one of the benchmark's.
 # Only the train split is used (extra training data of configs/highway_pretrained.yaml); val and test are listed
 # because every recipe has them.
 #

@@ -21,10 +21,11 @@
 # and scored on the benchmark's test split and on the types it never saw, group by group, beside the baselines:
 #   .venv/bin/python benchmarks/accuracy_highway.py --future 3s --out runs/bench_highway_3s_1200 \
 #       --stage checkpoint --checkpoint fim_predictor/assets/fim_highway.pt
-#   .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_unseen.yaml --stage build --splits test
+#   .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_unseen.yaml --stage build \
+#       --splits test
 #   .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_unseen.yaml --stage checkpoint \
 #       --checkpoint fim_predictor/assets/fim_highway.pt
-# Training took 3,294 s on one thread of the 2-core AMD EPYC (2026-12-23, code of 623f4d2, the other core training
+# Training took 3,294 s on one thread of the 2-core AMD EPYC (2026-12-23, code of c4b7c19, the other core training
 # another run). Metrics in benchmarks/RESULTS.md ("The shipped checkpoint, trained with slow traffic"):
 # brier-minFDE_6 1.723 on the 5,591 test windows against 2.278 for the 6-mode lane heuristic, ahead of it on every
 # scenario type, and ahead of it on each of the three unseen types.
