@@ -181,7 +181,7 @@ def test_train_reads_a_list_of_shard_folders(tmp_path, cache) -> None:
         (other / "shards" / shard.name).symlink_to(shard)
     folders = json.dumps([str(cache / "train"), str(other)])
     cfg = _config(tmp_path, cache, "data.source=shards", f"data.train={folders}", f"data.val={cache / 'val'}", name="b")
-    with pytest.raises(ValueError, match=r"other\) built with other sample settings|other.*other sample settings"):
+    with pytest.raises(ValueError, match=r"other\): built with other sample settings"):
         train(cfg)
 
 
