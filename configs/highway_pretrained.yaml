@@ -28,7 +28,7 @@
 # Training took 3,294 s on one thread of the 2-core AMD EPYC (2026-12-23, code of c4b7c19, the other core training
 # another run). Metrics in benchmarks/RESULTS.md ("The shipped checkpoint, trained with slow traffic"):
 # brier-minFDE_6 1.723 on the 5,591 test windows against 2.278 for the 6-mode lane heuristic, ahead of it on every
-# scenario type, and ahead of it on each of the three unseen types.
+# scenario type, and ahead of it on each of the three unseen types (seed 1 of this recipe loses highway exits).
 out: runs/pretrained
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
