@@ -96,6 +96,17 @@ def test_speed_randomised_recipe_slows_every_type():
     assert highway_config(benchmark, "highway-v0", 30.0).traffic_speed_factor == (1.0, 1.0)
 
 
+def test_lane_speed_recipe_gives_lanes_their_own_limits():
+    recipe = bench.load_recipe(bench.ROOT / "configs" / "bench_highway_lanes.yaml")
+    opts = recipe.options["train"]
+    assert opts.env_ids == ("highway-v0", "merge-v0")
+    for env_id in opts.env_ids:
+        assert highway_config(opts, env_id, opts.episode_seconds).lane_speed_limit == (8.0, 30.0)
+    others = [bench.load_recipe(bench.ROOT / "configs" / f"bench_highway_{n}.yaml") for n in ("3s", "speeds")]
+    assert all(o.options["train"].seed != opts.seed for o in others)
+    assert highway_config(others[0].options["train"], "highway-v0", 30.0).lane_speed_limit is None
+
+
 def test_build_view_baselines_and_tables(corpus, tmp_path):
     recipe, summaries = corpus
     test = ShardDataset(bench.split_dir(recipe, "test"))

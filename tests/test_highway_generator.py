@@ -193,6 +193,35 @@ def test_traffic_speed_factor_slows_the_whole_episode():
     np.testing.assert_array_equal(again[0].positions, slow[0].positions)
 
 
+def test_lane_speed_limit_gives_each_lane_its_own_speed():
+    base = generate_scene_list(small_config("highway-v0"), seed=4, num_episodes=1)
+    assert base[0].metadata["lane_speed_limits"] == ()  # the default draws nothing: the scenes above stay the same
+    config = small_config("highway-v0", lane_speed_limit=(8.0, 30.0))
+    lanes = generate_scene_list(config, seed=4, num_episodes=1)
+    limits = lanes[0].metadata["lane_speed_limits"]
+    assert len(limits) == 3 and all(8.0 <= v <= 30.0 for v in limits)
+    assert all(s.metadata["lane_speed_limits"] == limits for s in lanes), "one draw per episode"
+    # IDM caps the target speed at the lane's limit: above it only just after a lane change into a slower lane.
+    excess, speeds = [], {}
+    for scene in lanes:
+        lane_of = scene.metadata["lane_index"]
+        for k, t in zip(*np.nonzero(scene.valid & (lane_of >= 0)), strict=True):
+            index = int(scene.metadata["lane_ids"][lane_of[k, t]].split("#")[1])
+            speed = float(np.linalg.norm(scene.velocities[k, t]))
+            excess.append(speed - limits[index])
+            speeds.setdefault(index, []).append(speed)
+    assert np.mean(np.asarray(excess) > 0.5) < 0.05
+    slowest = int(np.argmin(limits))
+    assert np.mean(speeds[slowest]) < min(np.mean(v) for i, v in speeds.items() if i != slowest) - 3.0
+    again = generate_scene_list(config, seed=4, num_episodes=1)
+    assert again[0].metadata["lane_speed_limits"] == limits
+    np.testing.assert_array_equal(again[0].positions, lanes[0].positions)
+    with pytest.raises(ValueError, match="lane_speed_limit must be None or a range above 0"):
+        HighwayConfig(lane_speed_limit=(0.0, 10.0))
+    with pytest.raises(ValueError, match="low <= high"):
+        HighwayConfig(lane_speed_limit=(20.0, 10.0))
+
+
 def test_mirror_y_flips_the_frame():
     a = generate_scene_list(small_config("merge-v0", mirror_y=False), seed=0, num_episodes=1)[0]
     b = generate_scene_list(small_config("merge-v0"), seed=0, num_episodes=1)[0]

@@ -42,6 +42,7 @@ from fim_env.scenes.highway_drivers import (
     DriverAssigner,
     make_ego_autonomous,
     restore_idm_class_attributes,
+    set_lane_speed_limits,
     snapshot_idm_class_attributes,
 )
 from fim_env.scenes.highway_map import LaneNetwork, crop_lanes, extract_lane_network
@@ -200,6 +201,7 @@ def _record_episode(
         _silence(u)
         make_ego_autonomous(u)
         assigner = DriverAssigner(config, rng)
+        assigner.lane_speed_limits = set_lane_speed_limits(u.road, config, rng)
         for vehicle in u.road.vehicles:
             assigner.assign(vehicle)
         network = extract_lane_network(u.road.network, spacing=config.lane_spacing, mirror_y=config.mirror_y)
@@ -296,6 +298,7 @@ def _episode_scenes(env: Any, config: HighwayConfig, seed: int, episode: int) ->
                     "episode_steps": (int(start), int(stop)),
                     "env_config": dict(sampled),
                     "traffic_speed_factor": assigner.traffic_speed,
+                    "lane_speed_limits": assigner.lane_speed_limits,
                     "driver_kinds": tuple(str(k) for k in kinds[agents]),
                     "lane_ids": lane_ids,
                     "lane_index": rec.lanes[agents, start:stop].copy(),

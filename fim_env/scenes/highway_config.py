@@ -187,6 +187,11 @@ class HighwayConfig:
             highway-env's traffic and draws nothing, so the scenes of existing seeds stay the same. Below 1 the
             whole road drives slowly, as in congestion: otherwise only 4% of the accuracy corpus's highway and merge
             windows are below 12 m/s, and slow driving comes mostly at intersections and roundabouts, with turns.
+        lane_speed_limit: Range [m/s] of per-episode lane speed limits: one limit is drawn for each lane index
+            and set on the lane of that index of every road segment (lane 0 of every segment gets the first
+            draw), so parallel lanes drive at different speeds, as beside a queue for an exit. highway-env's IDM
+            caps every vehicle's target speed at its lane's limit, and vehicles faster than their lane's limit at
+            reset start at it. ``None`` (the default) keeps highway-env's limits and draws nothing.
         driver_mix: Fractions of driver kinds, keys of ``drivers``, summing to 1.
         drivers: The driver kinds.
         min_focal_distance: The focal agent travels at least this far [m] in its window.
@@ -214,6 +219,7 @@ class HighwayConfig:
     env_ranges: Mapping[str, Range] | None = None
     initial_speed_factor: Range = (0.85, 1.15)
     traffic_speed_factor: Range = (1.0, 1.0)
+    lane_speed_limit: Range | None = None
     driver_mix: Mapping[str, float] = field(default_factory=_default_mix)
     drivers: Mapping[str, DriverProfile] = field(default_factory=_default_drivers)
     min_focal_distance: float = 2.0
@@ -317,9 +323,16 @@ class HighwayConfig:
         low_traffic = self.traffic_speed_factor[0]
         if not (isinstance(low_traffic, int | float) and math.isfinite(low_traffic) and low_traffic > 0):
             raise ValueError(f"HighwayConfig.traffic_speed_factor must lie above 0, got {self.traffic_speed_factor!r}")
+        if self.lane_speed_limit is not None:
+            low_limit = self.lane_speed_limit[0]
+            if not (isinstance(low_limit, int | float) and math.isfinite(low_limit) and low_limit > 0):
+                raise ValueError(
+                    f"HighwayConfig.lane_speed_limit must be None or a range above 0 m/s, got {self.lane_speed_limit!r}"
+                )
         ranges = {
             "initial_speed_factor": self.initial_speed_factor,
             "traffic_speed_factor": self.traffic_speed_factor,
+            **({} if self.lane_speed_limit is None else {"lane_speed_limit": self.lane_speed_limit}),
             **self.resolved_env_ranges(),
         }
         for kind, profile in self.drivers.items():

@@ -100,7 +100,7 @@ class SourceOptions:
         return self.episodes if self.env_episodes is None else self.env_episodes[index]
 
 
-_RANGE_FIELDS = ("initial_speed_factor",)
+_RANGE_FIELDS = ("initial_speed_factor", "traffic_speed_factor", "lane_speed_limit")
 
 
 def highway_config(options: SourceOptions, env_id: str, episode_seconds: float) -> Any:
@@ -120,7 +120,7 @@ def highway_config(options: SourceOptions, env_id: str, episode_seconds: float) 
         raise ValueError(f"highway overrides for {env_id}: unknown fields {unknown}; valid: {sorted(valid)}")
     values: dict[str, Any] = {"episode_seconds": episode_seconds, **overrides}
     for name in _RANGE_FIELDS:
-        if name in values:
+        if values.get(name) is not None:
             values[name] = tuple(values[name])
     if values.get("env_ranges") is not None:
         values["env_ranges"] = {k: tuple(v) for k, v in values["env_ranges"].items()}
