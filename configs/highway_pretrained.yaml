@@ -1,16 +1,21 @@
 # The recipe of the shipped pretrained checkpoint (fim_predictor/assets/fim_highway.pt): the model of
 # configs/highway.yaml with decoder.member_weights on (the refinement starts from a learned weighting of each
 # cluster's proposals; at this scale it refines, on the quickstart's budget it did not pay, benchmarks/RESULTS.md),
-# trained on two folders read as one split:
+# trained on three folders read as one split:
 # - the first 1,200 training episodes of the highway-env accuracy benchmark's corpus (configs/bench_highway_3s.yaml:
 #   highway / merge / roundabout / intersection, mixed drivers, 2 s history + 3 s future at 10 Hz; its val and test
 #   splits have their own seed streams, so the test split stays held out): 42,715 windows;
 # - 240 episodes of the same four types with each episode's traffic slowed by a factor in [0.3, 1]
 #   (configs/bench_highway_speeds.yaml, own seeds): 9,757 windows. Without them the model took slow traffic on a
-#   straight multi-lane road for turning traffic and lost on highway exits, a type it never saw.
+#   straight multi-lane road for turning traffic and lost on highway exits, a type it never saw;
+# - 180 episodes of highway-v0 and merge-v0 with a speed limit in [8, 30] m/s drawn for each lane
+#   (configs/bench_highway_lanes.yaml, own seeds): 7,358 windows. Without them a fast car beside slower lanes
+#   was planned across those lanes.
 #   .venv/bin/python benchmarks/accuracy_highway.py --future 3s --stage build --build-limit 1200 \
 #       --out runs/bench_highway_3s_1200
 #   .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_speeds.yaml --stage build \
+#       --splits train
+#   .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_lanes.yaml --stage build \
 #       --splits train
 #   .venv/bin/python -m fim_predictor.train --config configs/highway_pretrained.yaml --resume auto
 # then the probabilities' temperature is fitted on the benchmark's validation split and the weights (no optimiser
@@ -25,10 +30,12 @@
 #       --splits test
 #   .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_unseen.yaml --stage checkpoint \
 #       --checkpoint fim_predictor/assets/fim_highway.pt
-# Training took 3,294 s on one thread of the 2-core AMD EPYC (2026-12-23, code of c4b7c19, the other core training
-# another run). Metrics in benchmarks/RESULTS.md ("The shipped checkpoint, trained with slow traffic"):
-# brier-minFDE_6 1.723 on the 5,591 test windows against 2.278 for the 6-mode lane heuristic, ahead of it on every
-# scenario type, and ahead of it on each of the three unseen types (seed 1 of this recipe loses highway exits).
+# The seed: seeds 0 and 1 were trained side by side, and the one with the better validation brier-minFDE_6 at the
+# last step (1.707 against 1.808) ships. Training took about 55 min on one thread of the 2-core AMD EPYC
+# (2026-12-24, code of 3acb8f5, the other core training the other seed). Metrics in benchmarks/RESULTS.md ("The
+# shipped checkpoint, trained with lanes at different speeds"): brier-minFDE_6 1.841 on the 5,591 test windows
+# against 2.278 for the 6-mode lane heuristic (0.81x), ahead of it on every scenario type and on each of the three
+# unseen types (0.77x overall); seed 0 of this recipe loses roundabouts (1.09x).
 out: runs/pretrained
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
@@ -40,7 +47,7 @@ model:
             lane_anchor: true, lane_scores: true, member_weights: true}
 data:
   source: shards
-  train: [runs/bench_highway_3s_1200/train, runs/bench_highway_speeds/train]
+  train: [runs/bench_highway_3s_1200/train, runs/bench_highway_speeds/train, runs/bench_highway_lanes/train]
   val: runs/bench_highway_3s_1200/val
   sample: {max_agents: 16, max_lanes: 48}
 optim:
@@ -53,13 +60,13 @@ optim:
   ema_decay: 0.98
 train:
   epochs: 2
-  max_steps: 5340           # the steps of 2 epochs of the benchmark's 42,715 windows (1.6 epochs of both folders)
+  max_steps: 5340           # the steps of 2 epochs of the benchmark's 42,715 windows (1.4 epochs of the three folders)
   batch_size: 16
   eval_every: null          # validate at the end of each epoch
   checkpoint_every: 500
   best_metric: brier-minFDE_6
   metrics_k: [6]
-  seed: 0
+  seed: 1
   device: auto
   threads: 1
   num_workers: 0

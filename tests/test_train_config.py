@@ -229,12 +229,16 @@ def test_module_entry_point_help() -> None:
 
 
 def test_the_shipped_recipe_is_the_shipped_model() -> None:
-    """configs/highway_pretrained.yaml trains the architecture of the shipped file, on its two folders."""
+    """configs/highway_pretrained.yaml trains the architecture of the shipped file, on its three folders."""
     from fim_predictor import checkpoint as ckpt
     from fim_predictor.checkpoint import load_checkpoint
 
     config = load_config(CONFIGS / "highway_pretrained.yaml")
-    assert config["data"]["train"] == ["runs/bench_highway_3s_1200/train", "runs/bench_highway_speeds/train"]
+    assert config["data"]["train"] == [
+        "runs/bench_highway_3s_1200/train",
+        "runs/bench_highway_speeds/train",
+        "runs/bench_highway_lanes/train",
+    ]
     recipe = model_config(config)
     assert (
         recipe.decoder.member_weights and not model_config(load_config(CONFIGS / "highway.yaml")).decoder.member_weights
