@@ -42,7 +42,6 @@ from fim_env.scenes.highway_drivers import (
     DriverAssigner,
     make_ego_autonomous,
     restore_idm_class_attributes,
-    set_lane_speed_limits,
     snapshot_idm_class_attributes,
 )
 from fim_env.scenes.highway_map import LaneNetwork, crop_lanes, extract_lane_network
@@ -201,7 +200,7 @@ def _record_episode(
         _silence(u)
         make_ego_autonomous(u)
         assigner = DriverAssigner(config, rng)
-        assigner.lane_speed_limits = set_lane_speed_limits(u.road, config, rng)
+        assigner.limit_lanes(u.road)
         for vehicle in u.road.vehicles:
             assigner.assign(vehicle)
         network = extract_lane_network(u.road.network, spacing=config.lane_spacing, mirror_y=config.mirror_y)

@@ -56,36 +56,6 @@ def make_ego_autonomous(env: Any) -> None:
     env.controlled_vehicles = replaced
 
 
-def set_lane_speed_limits(road: Any, config: HighwayConfig, rng: np.random.Generator) -> tuple[float, ...]:
-    """Draw ``config.lane_speed_limit`` once per lane index and set it on every lane of ``road``'s network.
-
-    Vehicles faster than their lane's new limit are slowed to it, so that no episode starts with a hard brake.
-
-    Args:
-        road: A highway-env ``Road`` just after ``reset``.
-        config: Source of the range; ``None`` returns ``()`` and draws nothing.
-        rng: The episode's generator.
-
-    Returns:
-        The limit of each lane index [m/s].
-    """
-    if config.lane_speed_limit is None:
-        return ()
-    graph = road.network.graph
-    lanes = max(len(graph[a][b]) for a in graph for b in graph[a])
-    low, high = (float(v) for v in config.lane_speed_limit)
-    limits = tuple(float(v) for v in rng.uniform(low, high, size=lanes))
-    for a in graph:
-        for b in graph[a]:
-            for i, lane in enumerate(graph[a][b]):
-                lane.speed_limit = limits[i]
-    for vehicle in road.vehicles:
-        lane = getattr(vehicle, "lane", None)
-        if lane is not None and vehicle.speed > lane.speed_limit:
-            vehicle.speed = float(lane.speed_limit)
-    return limits
-
-
 class DriverAssigner:
     """Gives every new ``IDMVehicle`` a driver kind and its own behaviour parameters, once.
 
@@ -105,12 +75,41 @@ class DriverAssigner:
         # Drawn only for a real range, so that configs without one keep their random streams (and scenes).
         self.traffic_speed = float(rng.uniform(low, high)) if high > low else low
         """This episode's factor on every IDM vehicle's speed and target speed (``traffic_speed_factor``)."""
+        self._lane_speed_range = config.lane_speed_limit
         self.lane_speed_limits: tuple[float, ...] = ()
-        """This episode's limit by lane index (``lane_speed_limit``), set by the generator after reset."""
+        """This episode's limit by lane index (``lane_speed_limit``; empty without one), set by :meth:`limit_lanes`."""
         self._idm = _idm_class()
         self.kind_of: dict[int, str] = {}
         """Driver kind by ``id(vehicle)`` of the vehicles seen."""
         self._alive: list[Any] = []  # keeps seen vehicles alive so that their id() is never reused
+
+    def limit_lanes(self, road: Any) -> tuple[float, ...]:
+        """Draw ``lane_speed_limit`` once per lane index and set it on that lane of every segment of ``road``.
+
+        Vehicles faster than their lane's new limit are slowed to it, so that no episode starts with a hard brake.
+        Without a ``lane_speed_limit`` nothing is drawn or changed.
+
+        Args:
+            road: A highway-env ``Road`` just after ``reset``.
+
+        Returns:
+            :attr:`lane_speed_limits`, the limit of each lane index [m/s].
+        """
+        if self._lane_speed_range is None:
+            return self.lane_speed_limits
+        graph = road.network.graph
+        count = max(len(graph[a][b]) for a in graph for b in graph[a])
+        low, high = (float(v) for v in self._lane_speed_range)
+        self.lane_speed_limits = tuple(float(v) for v in self._rng.uniform(low, high, size=count))
+        for a in graph:
+            for b in graph[a]:
+                for i, lane in enumerate(graph[a][b]):
+                    lane.speed_limit = self.lane_speed_limits[i]
+        for vehicle in road.vehicles:
+            lane = getattr(vehicle, "lane", None)
+            if lane is not None and vehicle.speed > lane.speed_limit:
+                vehicle.speed = float(lane.speed_limit)
+        return self.lane_speed_limits
 
     def assign(self, vehicle: Any, *, jitter_speed: bool = True) -> str | None:
         """Randomise ``vehicle`` if it is an ``IDMVehicle`` not seen before; returns its kind (``None``: not IDM).
