@@ -46,6 +46,7 @@ from fim_predictor.inference import (
     resolve_device,
     rollout_generator,
     run_model,
+    set_threads,
 )
 from fim_predictor.metrics import ArgoverseAccumulator, CalibrationAccumulator, NuScenesAccumulator, format_table
 from fim_predictor.model.contract import check_compatible
@@ -92,6 +93,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--cv-modes", type=int, default=1, help="modes of the constant-velocity baseline (default 1)")
     p.add_argument("--limit", type=int, help="evaluate only the first N samples")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--threads", type=int, help="CPU threads for torch (default: one per core)")
     return p
 
 
@@ -310,6 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         for option, value in (("--out", args.out), ("--submission-out", args.submission_out)):
             if value:  # before the model runs, not after
                 check_output_file(value, option)
+        set_threads(args.threads)
         device = resolve_device(args.device)
         dataset = open_split(args.data, args.split)
         model, path = load_predictor(args.checkpoint, device)

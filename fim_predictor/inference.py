@@ -29,6 +29,7 @@ __all__ = [
     "iterate_batches",
     "load_predictor",
     "resolve_checkpoint",
+    "set_threads",
     "resolve_device",
     "rollout_generator",
     "run_model",
@@ -37,6 +38,22 @@ __all__ = [
 ]
 
 TRAIN_HINT = "train one with `fim train --config configs/highway.yaml` and pass --checkpoint PATH"
+
+
+def set_threads(count: int | None) -> None:
+    """Limit torch's CPU threads to ``count`` (``None`` keeps torch's default, one per core).
+
+    Two jobs side by side at the default oversubscribe the cores: on the 2-core CI machine two `fim calibrate` runs
+    at 2 threads each had not finished after 7 min, against about 75 s each at one thread.
+
+    Raises:
+        ValueError: For a count below 1.
+    """
+    if count is None:
+        return
+    if count < 1:
+        raise ValueError(f"--threads must be >= 1, got {count}")
+    torch.set_num_threads(int(count))
 
 
 def resolve_device(name: str | torch.device = "auto") -> torch.device:

@@ -192,16 +192,19 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--device", default="cpu", help="cpu (default), auto (CUDA if available), cuda, cuda:N")
     p.add_argument("--json", help="also write the fit as JSON here")
+    p.add_argument("--threads", type=int, help="CPU threads for torch (default: one per core)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """Fit, write, print the fit; returns the exit status."""
     from fim_predictor.evaluate import open_split
+    from fim_predictor.inference import set_threads
     from fim_predictor.submissions._io import atomic_write_json
 
     args = make_parser().parse_args(argv)
     try:
+        set_threads(args.threads)
         fit = calibrate_checkpoint(
             args.checkpoint,
             open_split(args.data, args.split),

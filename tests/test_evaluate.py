@@ -132,6 +132,25 @@ def test_av2_submission_writer_from_evaluate(setup, tmp_path):
         write_submission("av1", tmp_path / "s.h5", pred)
 
 
+def test_threads_option(setup, capsys, tmp_path):
+    root, ckpt = setup
+    data = ["--checkpoint", ckpt, "--data", root / "data", "--split", "val", "--limit", 4]
+    before = torch.get_num_threads()
+    try:
+        code, _, err = run(capsys, *data, "--threads", 1, "--out", tmp_path / "one.json")
+        assert code == 0, err
+        assert torch.get_num_threads() == 1
+        code, _, err = run(capsys, *data, "--threads", 0)
+        assert code == 1 and "--threads must be >= 1, got 0" in err
+    finally:
+        torch.set_num_threads(before)
+    code, _, err = run(capsys, *data, "--out", tmp_path / "default.json")
+    assert code == 0, err
+    one, default = (json.loads((tmp_path / f"{n}.json").read_text())["rows"] for n in ("one", "default"))
+    for row in (MODEL_ROW, BASELINE_ROW):  # the thread count changes no figure beyond float reduction order
+        assert one[row]["argoverse"] == pytest.approx(default[row]["argoverse"], rel=1e-5)
+
+
 def test_bad_inputs(setup, capsys, tmp_path):
     root, ckpt = setup
     data = root / "data"

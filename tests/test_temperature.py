@@ -136,3 +136,19 @@ def test_fim_calibrate_command_in_place_and_bad_paths(built, tmp_path, capsys) -
     assert "missing.pt" in capsys.readouterr().err
     assert fim_main(["calibrate", "--checkpoint", str(target), "--data", str(root / "data")]) == 1
     assert "holds no built dataset" in capsys.readouterr().err  # the folder above the split
+
+
+def test_fim_calibrate_threads(built, tmp_path, capsys) -> None:
+    root, path = built
+    data = ["--checkpoint", str(path), "--data", str(root / "data"), "--split", "val"]
+    before = torch.get_num_threads()
+    try:
+        assert fim_main(["calibrate", *data, "--out", str(tmp_path / "a.pt")]) == 0
+        default = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["temperature"]
+        assert fim_main(["calibrate", *data, "--out", str(tmp_path / "b.pt"), "--threads", "1"]) == 0
+        assert torch.get_num_threads() == 1
+        assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["temperature"] == default
+        assert fim_main(["calibrate", *data, "--threads", "0"]) == 1
+        assert "--threads must be >= 1, got 0" in capsys.readouterr().err
+    finally:
+        torch.set_num_threads(before)
