@@ -35,7 +35,8 @@
 # (2026-12-24, code of 3acb8f5, the other core training the other seed). Metrics in benchmarks/RESULTS.md ("The
 # shipped checkpoint, trained with lanes at different speeds"): brier-minFDE_6 1.841 on the 5,591 test windows
 # against 2.278 for the 6-mode lane heuristic (0.81x), ahead of it on every scenario type and on each of the three
-# unseen types (0.77x overall); seed 0 of this recipe loses roundabouts (1.09x).
+# unseen types (0.77x overall). Seed 2, trained after the choice (validation 1.709), is ahead on every type too;
+# seed 0 loses roundabouts (1.09x).
 out: runs/pretrained
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
