@@ -43,8 +43,8 @@ TRAIN_HINT = "train one with `fim train --config configs/highway.yaml` and pass 
 def set_threads(count: int | None) -> None:
     """Limit torch's CPU threads to ``count`` (``None`` keeps torch's default, one per core).
 
-    Two jobs side by side at the default oversubscribe the cores: on this project's 2-core machine two `fim calibrate` runs
-    at 2 threads each had not finished after 7 min, against about 75 s each at one thread.
+    Two jobs side by side at the default oversubscribe the cores: on this project's 2-core machine two
+    `fim calibrate` runs at 2 threads each had not finished after 7 min, against about 75 s each at one thread.
 
     Raises:
         ValueError: For a count below 1.
