@@ -15,9 +15,9 @@ What it measures, on real highway-env samples (seed fixed; four envs, one target
 
 Models: ``shipped`` = the config (and weights) of ``fim_predictor/assets/fim_highway.pt`` via
 ``load_predictor("default")``; ``paper`` = ``preset_config("highway")`` (hidden 128, 4 Mamba layers, ``L`` 64 / 256;
-random weights). Vanilla is the same config with ``reasoner="none"`` (the OGM head stays on, so Vanilla also builds
-the grid tokens), its weights copied from FiM wherever the shapes match; ``vanilla-no-ogm`` (no grid at all) is
-timed too for context.
+random weights). Vanilla is the same config with ``reasoner="none"`` and, where the anchor is built from GRTs, the
+``cv`` anchor (the OGM head stays on, so Vanilla also builds the grid tokens), its weights copied from FiM wherever
+the shapes match; ``vanilla-no-ogm`` (no grid at all) is timed too for context.
 
 Usage::
 
@@ -182,14 +182,20 @@ def model_config(name: str) -> FiMConfig:
 
 
 def variant(config: FiMConfig, name: str) -> FiMConfig:
-    """``fim`` (as given), ``vanilla`` (``reasoner="none"``) or ``vanilla-no-ogm`` (also ``use_ogm=False``)."""
+    """``fim`` (as given), ``vanilla`` (``reasoner="none"``) or ``vanilla-no-ogm`` (also ``use_ogm=False``).
+
+    Without a reasoner there are no GRTs, so an anchor built from them (``grt``, ``blend``) becomes ``cv``, as in
+    ``benchmarks/accuracy_highway.py``'s Vanilla (with ``decoder.lane_anchor``: constant speed along the lane).
+    """
     if name == "fim":
         return config
-    if name == "vanilla":
-        return config.replace(reasoner="none")
-    if name == "vanilla-no-ogm":
-        return config.replace(reasoner="none", use_ogm=False)
-    raise ValueError(f"unknown variant {name!r}")
+    if name not in ("vanilla", "vanilla-no-ogm"):
+        raise ValueError(f"unknown variant {name!r}")
+    decoder = config.decoder
+    if decoder.anchor in ("grt", "blend"):
+        decoder = dataclasses.replace(decoder, anchor="cv")
+    use_ogm = config.use_ogm and name == "vanilla"
+    return config.replace(reasoner="none", use_ogm=use_ogm, decoder=decoder)
 
 
 def transfer_weights(model: torch.nn.Module, state: dict[str, torch.Tensor] | None) -> int:

@@ -81,6 +81,30 @@ def test_stage_split_inference_and_training() -> None:
     assert "irl_solve" in s_train["stages"]
 
 
+@pytest.mark.parametrize("anchor", ["blend", "grt", "cv"])
+def test_vanilla_of_a_grt_anchored_model_is_buildable(anchor: str) -> None:
+    config = tiny_config(decoder=tiny_decoder(head="bimamba", mamba_layers=1, anchor=anchor))
+    for name, ogm in (("vanilla", config.use_ogm), ("vanilla-no-ogm", False)):
+        cfg = ms.variant(config, name)
+        assert (cfg.reasoner, cfg.use_ogm) == ("none", ogm)
+        assert cfg.decoder.anchor == "cv"
+        assert dataclasses.replace(cfg.decoder, anchor=anchor) == config.decoder  # nothing else changed
+        model = ms.build_model(cfg, None, CPU)
+        ms.inference_fn(model, tiny_batch(cfg))()  # runs without GRTs
+    assert ms.variant(config, "fim") is config
+    with pytest.raises(ValueError, match="unknown variant"):
+        ms.variant(config, "c.a.")
+
+
+def test_vanilla_of_the_shipped_checkpoint() -> None:
+    config, state = ms.shipped_config()
+    vanilla = ms.variant(config, "vanilla")
+    assert vanilla.reasoner == "none"
+    model = ms.build_model(vanilla, None, CPU)
+    assert ms.transfer_weights(model, state) > 0
+    ms.inference_fn(model, tiny_batch(vanilla, scenes=1, targets=1))()
+
+
 def test_interleaved_timing_summary() -> None:
     calls: list[str] = []
     fns = {"fim": lambda: calls.append("fim"), "vanilla": lambda: calls.append("vanilla")}
