@@ -36,7 +36,8 @@
 # shipped checkpoint, trained with lanes at different speeds"): brier-minFDE_6 1.841 on the 5,591 test windows
 # against 2.278 for the 6-mode lane heuristic (0.81x), ahead of it on every scenario type and on each of the three
 # unseen types (0.77x overall). Seed 2, trained after the choice (validation 1.709), is ahead on every type too;
-# seed 0 loses roundabouts (1.09x).
+# seed 0 loses roundabouts (1.09x). On a 2-core AMD EPYC with AVX-512 the same recipe trains in 22 min, and seed 0
+# trains another model there (ahead on every type; with 14% more steps it loses roundabouts: RESULTS.md, ninth pass).
 out: runs/pretrained
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
