@@ -621,7 +621,12 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-val-samples", type=int, default=Budget.max_val_samples, help="0 = all")
     p.add_argument("--max-test-samples", type=int, default=0, help="0 = all")
     p.add_argument("--batch-size", type=int, default=Budget.batch_size)
-    p.add_argument("--threads", type=int, default=Budget.threads, help="torch threads per training run")
+    p.add_argument(
+        "--threads",
+        type=int,
+        help=f"torch threads per training run (default {Budget.threads}); with --stage checkpoint, of the scoring "
+        "(default: torch's, one per core)",
+    )
     p.add_argument("--parallel", type=int, default=2, help="training runs at once")
     p.add_argument("--variant", help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, help=argparse.SUPPRESS)
@@ -642,7 +647,7 @@ def _variants(args: argparse.Namespace) -> list[str]:
 
 def _budget(args: argparse.Namespace) -> Budget:
     for name in ("epochs", "batch_size", "threads", "parallel", "workers"):
-        if getattr(args, name) < 1:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     return Budget(
         epochs=args.epochs,
@@ -650,7 +655,7 @@ def _budget(args: argparse.Namespace) -> Budget:
         max_val_samples=args.max_val_samples or None,
         max_test_samples=args.max_test_samples or None,
         batch_size=args.batch_size,
-        threads=args.threads,
+        threads=Budget.threads if args.threads is None else args.threads,
     )
 
 
@@ -712,7 +717,8 @@ def _passthrough(args: argparse.Namespace) -> list[str]:
     """The arguments a child run needs to see the same recipe and budget."""
     out = ["--future", args.future, "--epochs", str(args.epochs), "--batch-size", str(args.batch_size)]
     out += ["--max-train-samples", str(args.max_train_samples), "--max-val-samples", str(args.max_val_samples)]
-    out += ["--max-test-samples", str(args.max_test_samples), "--threads", str(args.threads)]
+    threads = Budget.threads if args.threads is None else args.threads
+    out += ["--max-test-samples", str(args.max_test_samples), "--threads", str(threads)]
     if args.recipe:
         out += ["--recipe", args.recipe]
     if args.out:
@@ -749,6 +755,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.checkpoint:
             print("error: --stage checkpoint needs --checkpoint", file=sys.stderr)
             return 2
+        if args.threads is not None:  # two scorings side by side at torch's default oversubscribe the cores
+            torch.set_num_threads(args.threads)
         text = score_checkpoint(recipe, args.checkpoint, budget.max_test_samples, argv, rollouts=args.eval_rollouts)
         print(text)
         return 0

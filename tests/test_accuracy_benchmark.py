@@ -181,3 +181,25 @@ def test_score_checkpoint_puts_a_trained_model_beside_the_baselines(corpus):
     assert "eval rollouts) on" in text
     bench.score_checkpoint(recipe, str(checkpoint), 6, None, rollouts=8)
     assert json.loads((recipe.out / "checkpoint.json").read_text())["eval_rollouts"] == 8
+
+
+def test_score_checkpoint_takes_threads(corpus):
+    recipe, _ = corpus
+    budget = bench.Budget(epochs=1, max_train_samples=8, max_val_samples=4, max_test_samples=6, batch_size=4)
+    bench.run_one(recipe, "vanilla", 0, budget)  # reused when a test above made it
+    checkpoint = str(bench.run_dir(recipe, "vanilla", 0) / "best.pt")
+    args = ["--recipe", str(recipe.path), "--out", str(recipe.out), "--stage", "checkpoint", "--checkpoint", checkpoint]
+    args += ["--max-test-samples", "6"]
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert bench.main(args) == 0  # without --threads, torch's count stays
+        assert torch.get_num_threads() == 2
+        assert "with 2 thread(s)" in json.loads((recipe.out / "checkpoint.json").read_text())["machine"]
+        assert bench.main([*args, "--threads", "1"]) == 0
+        assert torch.get_num_threads() == 1
+        assert "with 1 thread(s)" in json.loads((recipe.out / "checkpoint.json").read_text())["machine"]
+        assert bench.main([*args, "--threads", "0"]) == 2
+    finally:
+        torch.set_num_threads(before)
+    assert bench._passthrough(bench.make_parser().parse_args([]))[-2:] == ["--threads", str(bench.Budget.threads)]
