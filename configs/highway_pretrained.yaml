@@ -30,14 +30,14 @@
 #       --splits test
 #   .venv/bin/python benchmarks/accuracy_highway.py --recipe configs/bench_highway_unseen.yaml --stage checkpoint \
 #       --checkpoint fim_predictor/assets/fim_highway.pt
-# The seed: the recipe was run with seeds 0, 1 and 2 on two 2-core AMD EPYC CPUs, one with AVX2 only and one with
-# AVX-512 (the same seed trains another model on each), and the run with the best validation brier-minFDE_6 at the
-# last step ships: seed 1 on the AVX-512 CPU (1.687; the other five 1.707-1.808), 23 min on one thread (2026-12-24,
-# code of c8aee66, the other core training seed 2). Metrics in benchmarks/RESULTS.md ("The shipped checkpoint: the
-# lane-speed recipe retrained on an AVX-512 CPU"): brier-minFDE_6 1.727 on the 5,591 test windows against 2.278 for
-# the 6-mode lane heuristic (0.76x), ahead of it on every scenario type and on each of the three unseen types (0.73x
-# overall). Over the six runs: 0.76-0.83x and 0.73-0.87x; one (AVX2 seed 0) loses roundabouts (1.09x), and with
-# 14% more steps (train.max_steps=6090) AVX-512 seed 0 loses them too (1.07x).
+# The seed: seeds 0 and 1 were trained side by side, and the one with the better validation brier-minFDE_6 at the
+# last step (1.707 against 1.808) ships. Training took about 55 min on one thread of the 2-core AMD EPYC
+# (2026-12-24, code of 3acb8f5, the other core training the other seed). Metrics in benchmarks/RESULTS.md ("The
+# shipped checkpoint, trained with lanes at different speeds"): brier-minFDE_6 1.841 on the 5,591 test windows
+# against 2.278 for the 6-mode lane heuristic (0.81x), ahead of it on every scenario type and on each of the three
+# unseen types (0.77x overall). Seed 2, trained after the choice (validation 1.709), is ahead on every type too;
+# seed 0 loses roundabouts (1.09x). On a 2-core AMD EPYC with AVX-512 the same recipe trains in 22 min, and seed 0
+# trains another model there (ahead on every type; with 14% more steps it loses roundabouts: RESULTS.md, ninth pass).
 out: runs/pretrained
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
