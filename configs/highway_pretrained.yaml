@@ -36,8 +36,9 @@
 # shipped checkpoint, trained with lanes at different speeds"): brier-minFDE_6 1.841 on the 5,591 test windows
 # against 2.278 for the 6-mode lane heuristic (0.81x), ahead of it on every scenario type and on each of the three
 # unseen types (0.77x overall). Seed 2, trained after the choice (validation 1.709), is ahead on every type too;
-# seed 0 loses roundabouts (1.09x). On a 2-core AMD EPYC with AVX-512 the same recipe trains in 22 min, and seed 0
-# trains another model there (ahead on every type; with 14% more steps it loses roundabouts: RESULTS.md, ninth pass).
+# seed 0 loses roundabouts (1.09x). On a 2-core AMD EPYC with AVX-512 the same recipe trains in 22-23 min and the
+# same seeds train other models (RESULTS.md, ninth pass): seed 1 there validates better (1.687) but drives off the
+# road in closed-loop roundabouts far more often (41% against 1%), so it was not shipped.
 out: runs/pretrained
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
