@@ -17,6 +17,7 @@
     .venv/bin/python benchmarks/closed_loop.py                  # the study (about 20 min on 2 busy cores)
     .venv/bin/python benchmarks/closed_loop.py --quick          # a smoke test (about 1 min)
     .venv/bin/python benchmarks/closed_loop.py --parts 1,2      # some parts only
+    .venv/bin/python benchmarks/closed_loop.py --parts 2 --envs roundabout-v0 --traffic-seeds 10-39  # more seeds
 
 It prints a markdown report (budgets included) and writes the raw figures as JSON (``--out``).
 """
@@ -31,7 +32,7 @@ import sys
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -331,6 +332,40 @@ def report(results: dict[str, Any], budget: Budget, meta: dict[str, Any]) -> str
     return "\n".join(lines)
 
 
+def make_budget(*, quick: bool = False, envs: str | None = None, traffic_seeds: str | None = None) -> Budget:
+    """The study's budget (or the quick one), with its scenario types and part 2's seeds replaced if given.
+
+    Args:
+        quick: Start from :data:`QUICK` instead of :class:`Budget`'s defaults.
+        envs: Comma-separated highway-env ids, e.g. ``"roundabout-v0"``.
+        traffic_seeds: Part 2's seeds: ``"A-B"`` (inclusive) or comma-separated, e.g. ``"10-39"`` or ``"0,3"``.
+
+    Raises:
+        ValueError: On an empty list, an unknown env id or a seed that is not a non-negative integer.
+    """
+    budget = QUICK if quick else Budget()
+    if envs is not None:
+        ids = tuple(e.strip() for e in envs.split(",") if e.strip())
+        unknown = [e for e in ids if e not in HIGHWAY_ENVS]
+        if not ids or unknown:
+            raise ValueError(f"--envs must name env ids among {list(HIGHWAY_ENVS)}, got {envs!r}")
+        budget = replace(budget, env_ids=ids)
+    if traffic_seeds is not None:
+        text = traffic_seeds.strip()
+        try:
+            if "-" in text:
+                first, last = (int(x) for x in text.split("-", 1))
+                seeds = tuple(range(first, last + 1))
+            else:
+                seeds = tuple(int(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            seeds = ()
+        if not seeds or min(seeds) < 0:
+            raise ValueError(f"--traffic-seeds must be 'A-B' or comma-separated seeds >= 0, got {traffic_seeds!r}")
+        budget = replace(budget, traffic_seeds=seeds)
+    return budget
+
+
 def load_predictors(checkpoint: str) -> tuple[Any, Any]:
     """The FiM predictor of a checkpoint and the constant-velocity baseline on its samples."""
     from fim_predictor.online import ConstantVelocityPredictor, FiMPredictor
@@ -358,13 +393,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="tiny budgets (smoke test)")
     p.add_argument("--parts", default="1,2,3", help="comma-separated parts to run (1 online, 2 traffic, 3 PPO)")
     p.add_argument("--out", default="runs/closed_loop/results.json", help="JSON of the raw figures")
+    p.add_argument("--envs", help=f"comma-separated env ids (default: {','.join(HIGHWAY_ENVS)})")
+    p.add_argument("--traffic-seeds", help="part 2's seeds: 'A-B' (inclusive) or comma-separated (default: 0-9)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     parts = sorted({int(x) for x in args.parts.split(",") if x.strip()})
     if not parts or any(x not in (1, 2, 3) for x in parts):
         p.error(f"--parts must name parts among 1, 2, 3, got {args.parts!r}")
-    budget = QUICK if args.quick else Budget()
+    try:
+        budget = make_budget(quick=args.quick, envs=args.envs, traffic_seeds=args.traffic_seeds)
+    except ValueError as error:
+        p.error(str(error))
     start = time.perf_counter()
     fim, cv = load_predictors(args.checkpoint)
     results = run(parts, budget, fim, cv)

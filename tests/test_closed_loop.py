@@ -345,3 +345,19 @@ def test_replay_holds_a_vehicle_that_left_the_recording():
     np.testing.assert_array_equal(replay.predict(scene, [1]).trajectories[0, 0, :, 0], [10.0, 10.0, 10.0, 10.0])
     with pytest.raises(ValueError, match="recording ends"):
         replay.predict(SimpleNamespace(metadata={"record_step": 18}, track_ids=scene.track_ids), [0])
+
+
+def test_budget_takes_envs_and_traffic_seeds():
+    bench = load_benchmark()
+    default = bench.make_budget()
+    assert default == bench.Budget() and default.traffic_seeds == tuple(range(10))
+    budget = bench.make_budget(envs="roundabout-v0", traffic_seeds="10-39")
+    assert budget.env_ids == ("roundabout-v0",) and budget.traffic_seeds == tuple(range(10, 40))
+    assert budget.online_episodes == default.online_episodes  # nothing else changes
+    quick = bench.make_budget(quick=True, traffic_seeds="3, 5")
+    assert quick.traffic_seeds == (3, 5) and quick.env_ids == bench.QUICK.env_ids
+    for bad in ({"envs": "racetrack-v0"}, {"envs": " , "}, {"traffic_seeds": "a-b"}, {"traffic_seeds": "5-4"}):
+        with pytest.raises(ValueError, match="--envs|--traffic-seeds"):
+            bench.make_budget(**bad)
+    with pytest.raises(SystemExit):
+        bench.main(["--traffic-seeds", "x", "--parts", "2"])
