@@ -451,6 +451,9 @@ def train(config: dict[str, Any], *, resume: str | None = None) -> TrainResult:
     try:
         run = _Run(config, resume)
         run.prepare()
-        return run.fit()
+        result = run.fit()
+        # gloo can abort a rank that destroys the group while a peer still uses it (rank 0 writes files last)
+        dist_utils.barrier()
+        return result
     finally:
         dist_utils.cleanup()
