@@ -645,6 +645,11 @@ def _variants(args: argparse.Namespace) -> list[str]:
     return seen
 
 
+def _training_threads(args: argparse.Namespace) -> int:
+    """``--threads`` for training runs: its value, or :class:`Budget`'s default when not given."""
+    return Budget.threads if args.threads is None else args.threads
+
+
 def _budget(args: argparse.Namespace) -> Budget:
     for name in ("epochs", "batch_size", "threads", "parallel", "workers"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
@@ -655,7 +660,7 @@ def _budget(args: argparse.Namespace) -> Budget:
         max_val_samples=args.max_val_samples or None,
         max_test_samples=args.max_test_samples or None,
         batch_size=args.batch_size,
-        threads=Budget.threads if args.threads is None else args.threads,
+        threads=_training_threads(args),
     )
 
 
@@ -717,8 +722,7 @@ def _passthrough(args: argparse.Namespace) -> list[str]:
     """The arguments a child run needs to see the same recipe and budget."""
     out = ["--future", args.future, "--epochs", str(args.epochs), "--batch-size", str(args.batch_size)]
     out += ["--max-train-samples", str(args.max_train_samples), "--max-val-samples", str(args.max_val_samples)]
-    threads = Budget.threads if args.threads is None else args.threads
-    out += ["--max-test-samples", str(args.max_test_samples), "--threads", str(threads)]
+    out += ["--max-test-samples", str(args.max_test_samples), "--threads", str(_training_threads(args))]
     if args.recipe:
         out += ["--recipe", args.recipe]
     if args.out:
