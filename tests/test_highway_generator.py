@@ -232,6 +232,44 @@ def test_mirror_y_flips_the_frame():
     assert a.map.lane_by_id()["a->b#0"].left_neighbor == "a->b#1"
 
 
+def test_mirrored_scene_is_the_other_traffic_side():
+    left = generate_scene_list(small_config("merge-v0", mirror_y=False), seed=0, num_episodes=1)
+    right = generate_scene_list(small_config("merge-v0"), seed=0, num_episodes=1)
+    for a, b in zip(left, right, strict=True):  # reflecting the y-down recording is what mirror_y stores
+        m = a.mirrored()
+        assert m.scenario_id == a.scenario_id + "-mirrored" and m.metadata["mirrored"]
+        np.testing.assert_allclose(m.positions, b.positions)
+        np.testing.assert_allclose(m.velocities, b.velocities)
+        np.testing.assert_allclose(wrap_angle(m.headings - b.headings)[b.valid], 0.0, atol=1e-9)
+        for la, lb in zip(m.map.lanes, b.map.lanes, strict=True):
+            assert (la.lane_id, la.left_neighbor, la.right_neighbor) == (lb.lane_id, lb.left_neighbor, lb.right_neighbor)
+            np.testing.assert_allclose(la.centerline, lb.centerline)
+        back = m.mirrored()  # an involution: the original scene, id and all
+        assert back.scenario_id == a.scenario_id and not back.metadata["mirrored"]
+        np.testing.assert_array_equal(back.positions, a.positions)
+        assert back.map.lanes[0].left_neighbor == a.map.lanes[0].left_neighbor
+
+
+def test_both_sides_stores_each_window_twice():
+    config = small_config("roundabout-v0")
+    plain = generate_scene_list(config, seed=3, num_episodes=1)
+    both = generate_scene_list(replace(config, both_sides=True), seed=3, num_episodes=1)
+    assert len(both) == 2 * len(plain)
+    for k, scene in enumerate(plain):  # the same simulation: the mirrored copy follows its original
+        right, left = both[2 * k], both[2 * k + 1]
+        np.testing.assert_array_equal(right.positions, scene.positions)
+        assert left.scenario_id == scene.scenario_id + "-mirrored" and left.focal_index == scene.focal_index
+        np.testing.assert_array_equal(left.positions[..., 1], -scene.positions[..., 1])
+
+
+def test_lane_speed_limit_prob_draws_per_episode():
+    config = small_config("highway-v0", lane_speed_limit=(8.0, 30.0), lane_speed_limit_prob=0.5)
+    limited = [generate_scene_list(config, seed=s, num_episodes=1)[0].metadata["lane_speed_limits"] for s in range(8)]
+    assert 0 < sum(bool(x) for x in limited) < 8  # some episodes keep highway-env's limits
+    with pytest.raises(ValueError, match="lane_speed_limit_prob must lie in"):
+        HighwayConfig(lane_speed_limit_prob=1.5)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [

@@ -306,6 +306,8 @@ def _episode_scenes(env: Any, config: HighwayConfig, seed: int, episode: int) ->
                 },
             )
         )
+        if config.both_sides:
+            scenes.append(scenes[-1].mirrored())
     return scenes
 
 

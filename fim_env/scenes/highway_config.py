@@ -205,6 +205,11 @@ class HighwayConfig:
         mirror_y: Store ``y -> -y`` (headings and lane sides follow): highway-env draws +y downwards, so its
             roads are right-hand traffic on screen but left-hand traffic in a y-up frame; mirroring gives
             right-hand traffic in the stored (y-up, counter-clockwise) frame.
+        both_sides: Each window is stored twice: as ``mirror_y`` says and reflected (:meth:`Scene.mirrored`, the
+            id suffixed ``-mirrored``), i.e. the same traffic driving on the right and on the left. The mirrored
+            copy costs no simulation; both copies share the focal agent.
+        lane_speed_limit_prob: The probability that an episode draws ``lane_speed_limit`` (otherwise it keeps
+            highway-env's limits and draws nothing more); ``1`` (the default) draws it for every episode.
     """
 
     env_id: str = "highway-v0"
@@ -228,6 +233,8 @@ class HighwayConfig:
     map_margin: float = 30.0
     lane_spacing: float = 2.0
     mirror_y: bool = True
+    both_sides: bool = False
+    lane_speed_limit_prob: float = 1.0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -317,6 +324,8 @@ class HighwayConfig:
                 f"a window ({self.window_steps} steps) is longer than an episode ({self.episode_steps} steps): "
                 "raise episode_seconds or lower history_seconds/future_seconds"
             )
+        if not (isinstance(self.lane_speed_limit_prob, int | float) and 0.0 <= self.lane_speed_limit_prob <= 1.0):
+            raise ValueError(f"HighwayConfig.lane_speed_limit_prob must lie in [0, 1], got {self.lane_speed_limit_prob!r}")
         if not 0.0 <= self.maneuver_focal_prob <= 1.0:
             raise ValueError(f"HighwayConfig.maneuver_focal_prob must lie in [0, 1], got {self.maneuver_focal_prob!r}")
         self._validate_mix()

@@ -76,6 +76,7 @@ class DriverAssigner:
         self.traffic_speed = float(rng.uniform(low, high)) if high > low else low
         """This episode's factor on every IDM vehicle's speed and target speed (``traffic_speed_factor``)."""
         self._lane_speed_range = config.lane_speed_limit
+        self._lane_speed_prob = float(config.lane_speed_limit_prob)
         self.lane_speed_limits: tuple[float, ...] = ()
         """This episode's limit by lane index (``lane_speed_limit``; empty without one), set by :meth:`limit_lanes`."""
         self._idm = _idm_class()
@@ -87,7 +88,8 @@ class DriverAssigner:
         """Draw ``lane_speed_limit`` once per lane index and set it on that lane of every segment of ``road``.
 
         Vehicles faster than their lane's new limit are slowed to it, so that no episode starts with a hard brake.
-        Without a ``lane_speed_limit`` nothing is drawn or changed.
+        Without a ``lane_speed_limit`` nothing is drawn or changed; with ``lane_speed_limit_prob < 1`` one more
+        number is drawn first, and an episode that loses that draw keeps highway-env's limits.
 
         Args:
             road: A highway-env ``Road`` just after ``reset``.
@@ -96,6 +98,9 @@ class DriverAssigner:
             :attr:`lane_speed_limits`, the limit of each lane index [m/s].
         """
         if self._lane_speed_range is None:
+            return self.lane_speed_limits
+        # the extra draw only below 1, so that configs without a probability keep their random streams (and scenes)
+        if self._lane_speed_prob < 1.0 and not self._rng.random() < self._lane_speed_prob:
             return self.lane_speed_limits
         graph = road.network.graph
         count = max(len(graph[a][b]) for a in graph for b in graph[a])

@@ -208,6 +208,49 @@ class Scene:
             valid=self.valid[:, keep],
         )
 
+    def mirrored(self) -> Scene:
+        """The scene reflected in the x axis (``y -> -y``): the same traffic on the other side of the road.
+
+        Right-hand traffic becomes left-hand traffic (as in the UK, Japan or Singapore) and back: positions,
+        velocities, map polylines and polygons change the sign of ``y``, headings change sign, and each lane's left
+        and right neighbours and boundaries swap. The scenario id gains the suffix ``-mirrored`` (a mirrored
+        scene mirrored again gets its own id back) and ``metadata["mirrored"]`` says which side it is.
+        """
+        flip = np.array([1.0, -1.0])
+
+        def reflect(points: np.ndarray | None) -> np.ndarray | None:
+            return None if points is None else np.asarray(points, dtype=np.float64) * flip
+
+        lanes = tuple(
+            replace(
+                lane,
+                centerline=reflect(lane.centerline),
+                left_neighbor=lane.right_neighbor,
+                right_neighbor=lane.left_neighbor,
+                left_boundary=reflect(lane.right_boundary),
+                right_boundary=reflect(lane.left_boundary),
+            )
+            for lane in self.map.lanes
+        )
+        scene_map = SceneMap(
+            lanes=lanes,
+            drivable_areas=tuple(reflect(a) for a in self.map.drivable_areas),
+            crosswalks=tuple(reflect(a) for a in self.map.crosswalks),
+            road_lines=tuple(reflect(a) for a in self.map.road_lines),
+        )
+        suffix = "-mirrored"
+        was = bool(self.metadata.get("mirrored", False))
+        sid = self.scenario_id[: -len(suffix)] if was and self.scenario_id.endswith(suffix) else self.scenario_id + suffix
+        return replace(
+            self,
+            scenario_id=sid,
+            positions=self.positions * flip,
+            headings=-self.headings,
+            velocities=self.velocities * flip,
+            map=scene_map,
+            metadata={**self.metadata, "mirrored": not was},
+        )
+
     def with_focal(self, focal_index: int) -> Scene:
         """The same scene with another focal agent (moved to the front of ``target_indices``)."""
         rest = [int(i) for i in self.target_indices if int(i) != focal_index]

@@ -151,7 +151,11 @@ class QIRLHead(nn.Module):
         """``[B, H*W, C]`` grid tokens -> ``[B, H, W]`` reward."""
         b, _, c = grid_tokens.shape
         grid_map = grid_tokens.transpose(1, 2).reshape(b, c, self.spec.height, self.spec.width)  # [B, C, H, W]
-        return self.reward_head(grid_map)  # [B, H, W]
+        # the IRL solve needs float32/64 (its logsumexp over 30 steps loses the policy in bf16): under autocast the
+        # reward head runs in at least float32
+        dtype = torch.promote_types(grid_map.dtype, torch.float32)
+        with torch.autocast(grid_map.device.type, enabled=False):
+            return self.reward_head(grid_map.to(dtype))  # [B, H, W]
 
     def forward(
         self,
@@ -196,7 +200,7 @@ class QIRLHead(nn.Module):
             if forced > 0:  # teacher forcing: the first GRTs are the demonstration (demo_rollouts)
                 demo = demo_path.to(cells.dtype)[:, None].expand(-1, forced, -1, -1)  # [B, n, T+1, 2]
                 cells = torch.cat([demo, cells[:, forced:]], dim=1)  # [B, L, T+1, 2]
-            positions = self.spec.cells_to_metres(cells).to(grid_tokens.dtype)  # [B, L, T+1, 2]
+            positions = self.spec.cells_to_metres(cells).to(reward.dtype)  # [B, L, T+1, 2]
             index = cells[..., 0] * self.spec.width + cells[..., 1]  # [B, L, T+1]
         return Reasoning(
             tokens=None,
