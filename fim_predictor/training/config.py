@@ -70,6 +70,7 @@ DEFAULTS: dict[str, Any] = {
     "train": {
         "epochs": 10,
         "max_steps": None,  # stop after this many steps (also shortens the schedule)
+        "time_budget": None,  # "2h" / "90m" / "850k samples": the run's length, its schedule spread over it
         "batch_size": 16,  # per rank
         "val_batch_size": None,  # default batch_size
         "eval_every": None,  # steps; None = at the end of every epoch
@@ -89,7 +90,7 @@ DEFAULTS: dict[str, Any] = {
     "log": {"tensorboard": True, "csv": True, "progress": True, "every": 1},
 }
 
-_NULLABLE_ANY = {"data.train", "data.val", "data.highway.cache"}
+_NULLABLE_ANY = {"data.train", "data.val", "data.highway.cache", "train.time_budget"}
 _NULLABLE_STR = {"train.init_from"}
 _NULLABLE_INT = {"train.eval_every", "train.threads", "train.max_steps", "train.val_batch_size"}
 _CHOICES = {
@@ -248,8 +249,17 @@ def resolve(config: dict[str, Any]) -> dict[str, Any]:
             raise ConfigError(f"{name} must be one of {choices}, got {config[section][key]!r}")
     _check_ranges(config)
     t, o = config["train"], config["optim"]
-    if t["epochs"] < 1 and t["max_steps"] is None:
-        raise ConfigError("train.epochs must be >= 1 (or set train.max_steps)")
+    if t["time_budget"] is not None:
+        from fim_predictor.training.budget import parse_budget
+
+        try:
+            parse_budget(t["time_budget"])
+        except ValueError as error:
+            raise ConfigError(str(error)) from error
+        if t["max_steps"] is not None:
+            raise ConfigError("set train.time_budget or train.max_steps, not both (the budget fixes the run's length)")
+    elif t["epochs"] < 1 and t["max_steps"] is None:
+        raise ConfigError("train.epochs must be >= 1 (or set train.max_steps or train.time_budget)")
     if len(o["piecewise_epochs"]) != len(o["piecewise_factors"]) or len(o["piecewise_epochs"]) < 2:
         raise ConfigError("optim.piecewise_epochs and optim.piecewise_factors need the same length (>= 2)")
     if sorted(o["piecewise_epochs"]) != list(o["piecewise_epochs"]):

@@ -16,6 +16,12 @@ name and shape match (:func:`~fim_predictor.training.state.init_from_checkpoint`
 it left at initialisation, and writes the full list to ``init_from.json``; it then trains from step 0 with its
 own optimiser and seed. A resumed run ignores ``init_from`` (its checkpoint already holds the weights).
 
+Budget (``train.time_budget``, :mod:`~fim_predictor.training.budget`): ``"2h"`` or ``"850k samples"`` sets the run's
+length instead of ``train.epochs``; the learning-rate schedule is spread over it. A time budget is planned into a
+step count after the first few steps (measured step and validation costs) and that count is kept in every
+checkpoint, so a resumed run follows the same schedule. The progress bar (and, without it, the line printed at
+each validation) shows the time elapsed and the time left.
+
 Files in the run folder (rank 0 only): ``config.yaml`` (the resolved config), ``last.pt``, ``best.pt``,
 ``train_log.csv``, ``val_log.csv``, ``tensorboard/``, ``summary.json``, ``init_from.json`` (warm starts), and for
 highway-env ``data/``.
@@ -42,6 +48,7 @@ from fim_predictor.metrics import ArgoverseAccumulator, mode_diversity
 from fim_predictor.model.fim import FiMModel
 from fim_predictor.submissions._io import atomic_write
 from fim_predictor.training import distributed as dist_utils
+from fim_predictor.training.budget import Budget, calibration_steps, format_duration, parse_budget, plan_steps
 from fim_predictor.training.config import ConfigError, dump, model_config
 from fim_predictor.training.data import EpochBatches, build_loader, prepare_splits, val_batches
 from fim_predictor.training.ema import WeightAverage
@@ -53,6 +60,7 @@ from fim_predictor.training.state import InitReport, capture_rng, init_from_chec
 __all__ = ["LOSS_TERMS", "NonFiniteLossError", "TrainResult", "parameter_hash", "resolve_resume", "train"]
 
 LOSS_TERMS = ("total", "irl", "ogm", "reg_proposal", "reg_all", "reg_refined", "cls")
+_UNPLANNED = 2**62  # total_steps of a time-budget run before it has measured its step cost
 _RESUME_SAFE_KEYS = {"out", "log", "train.epochs", "train.max_steps", "train.eval_every", "train.checkpoint_every"}
 
 
@@ -75,6 +83,8 @@ class TrainResult:
     val_samples: int = 0
     param_hash: str = ""
     init_from: dict[str, Any] | None = None
+    time_budget: str | None = None
+    planned_steps: int = 0
 
 
 def resolve_resume(resume: str | None, out: Path) -> Path | None:
@@ -194,8 +204,16 @@ class _Run:
         )
         self.val = val_batches(len(self.splits.val), t["val_batch_size"] or t["batch_size"], info.rank, info.world_size)
         per_epoch = self.sampler.num_batches
-        total = per_epoch * t["epochs"]
-        self.total_steps = min(total, t["max_steps"]) if t["max_steps"] else total
+        self.budget: Budget | None = None if t["time_budget"] is None else parse_budget(t["time_budget"])
+        self.planned = True  # whether total_steps is final (a time budget plans it after calibration_steps)
+        if self.budget is None:
+            total = per_epoch * t["epochs"]
+            self.total_steps = min(total, t["max_steps"]) if t["max_steps"] else total
+        elif self.budget.samples is not None:
+            self.total_steps = self.budget.steps_for_samples(t["batch_size"] * info.world_size)
+        else:
+            self.total_steps, self.planned = _UNPLANNED, False
+        self.elapsed = 0.0  # seconds of fit() over all sessions of this run (kept in checkpoints)
         torch.manual_seed(t["seed"])
         self.model = FiMModel(self.model_config).to(self.device)
         self.init_report: InitReport | None = None
@@ -209,7 +227,11 @@ class _Run:
         self.optimizer = _optimizer(self.model, cfg["optim"])
         decay = cfg["optim"]["ema_decay"]
         self.ema = WeightAverage(self.model, decay) if decay > 0 else None
-        factor = lr_factor(cfg["optim"], total_steps=self.total_steps, steps_per_epoch=per_epoch)
+        optim = cfg["optim"]
+
+        def factor(step: int) -> float:  # reads total_steps when called: a time budget plans it after a few steps
+            return lr_factor(optim, total_steps=self.total_steps, steps_per_epoch=per_epoch)(step)
+
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, factor)
         self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
         self.best: float | None = None
@@ -248,6 +270,9 @@ class _Run:
         self.skipped = int(data.get("skipped", 0))
         self.best = data.get("best")
         self.metrics = dict(ck.metrics or {})
+        self.elapsed = float(data.get("elapsed", 0.0))
+        if self.budget is not None and self.budget.seconds is not None and data.get("planned_steps"):
+            self.total_steps, self.planned = int(data["planned_steps"]), True
         if data.get("world_size", self.info.world_size) != self.info.world_size:
             warnings.warn(
                 "resuming with another number of ranks: the data order is not an exact continuation", stacklevel=2
@@ -278,6 +303,8 @@ class _Run:
                 "steps_per_epoch": self.sampler.num_batches,
                 "best": self.best,
                 "skipped": self.skipped,
+                "elapsed": self.elapsed,
+                "planned_steps": self.total_steps if self.planned else None,
             },
             train_config=self.config,
             metrics=self.metrics or None,
@@ -350,11 +377,60 @@ class _Run:
             raise NonFiniteLossError(f"step {self.step}: {what}; {self.skipped} steps skipped > train.max_skipped")
         return {**values, "grad_norm": ""}
 
+    # ------------------------------------------------------------------------------------------------ budget
+    def _validation_seconds(self) -> float:
+        """Seconds of one validation pass, from a few validation batches scaled to the split (every rank runs it)."""
+        probe = self.val[:2]
+        if not probe:
+            return 0.0
+        tick = time.perf_counter()
+        loader = build_loader(self.splits.val, probe, num_workers=self.config["train"]["num_workers"])
+        validate(self.model, loader, self.device, self.ks)
+        seconds = (time.perf_counter() - tick) * len(self.val) / len(probe)
+        return float(dist_utils.sum_across(torch.tensor([seconds], dtype=torch.float64))[0]) / self.info.world_size
+
+    def _plan(self, step_seconds: list[float]) -> None:
+        """Fix total_steps of a time budget from the measured costs (rank 0 decides, every rank follows)."""
+        assert self.budget is not None and self.budget.seconds is not None
+        val_seconds = self._validation_seconds()
+        per_step = sorted(step_seconds)[len(step_seconds) // 2]  # the median: robust to a slow step
+        total = plan_steps(
+            budget_seconds=self.budget.seconds,
+            elapsed_seconds=self.elapsed + val_seconds * 2 / max(1, len(self.val)),
+            steps_done=self.step + 1,
+            seconds_per_step=per_step,
+            seconds_per_validation=val_seconds,
+            steps_per_epoch=self.sampler.num_batches,
+            eval_every=self.config["train"]["eval_every"],
+        )
+        mine = torch.tensor([total if self.info.is_main else 0], dtype=torch.float64)
+        self.total_steps, self.planned = int(dist_utils.sum_across(mine)[0]), True
+        self._val_seconds = val_seconds
+        if self.info.is_main:
+            tqdm.write(
+                f"time budget {self.budget.text}: {per_step:.3f} s per step, {val_seconds:.1f} s per validation "
+                f"-> {self.total_steps} steps ({self.total_steps * self.config['train']['batch_size']} samples)",
+                file=sys.stderr,
+            )
+
+    def _time_left(self, step_seconds: float) -> float:
+        """Seconds the run still needs: its steps left and the validations among them."""
+        steps_left = max(0, self.total_steps - self.step)
+        every = self.config["train"]["eval_every"] or self.sampler.num_batches
+        validations = steps_left // max(1, every) + 1
+        return steps_left * step_seconds + validations * self._val_seconds
+
+    def _progress_line(self, step_seconds: float) -> str:
+        total = self.total_steps if self.planned else "?"
+        left = format_duration(self._time_left(step_seconds)) if self.planned else "?"
+        return f"step {self.step}/{total}, {format_duration(self.elapsed)} elapsed, about {left} left"
+
     def fit(self) -> TrainResult:
         cfg, t = self.config, self.config["train"]
         start = time.perf_counter()
+        base_elapsed = self.elapsed
         bar = tqdm(
-            total=self.total_steps,
+            total=self.total_steps if self.planned else None,
             initial=self.step,
             desc="train",
             unit="step",
@@ -362,6 +438,10 @@ class _Run:
             dynamic_ncols=True,
         )
         last_eval = self.step if self.metrics else -1
+        calibrate = calibration_steps(cfg["optim"]["warmup_steps"])
+        measured: list[float] = []  # seconds of this session's training steps, the first left out (one-off costs)
+        self._val_seconds = 0.0
+        step_avg, session_steps = 0.0, 0
         while self.step < self.total_steps:
             batches = self.sampler.batches(self.epoch, self.batch_in_epoch)
             loader = build_loader(self.splits.train, batches, num_workers=t["num_workers"])
@@ -370,32 +450,49 @@ class _Run:
                 size = len(batch) * self.info.world_size
                 lr = self.optimizer.param_groups[0]["lr"]
                 row = self._train_step(batch)
+                now = time.perf_counter()
+                seconds, tick = now - tick, now
+                self.elapsed = base_elapsed + (now - start)
+                session_steps += 1
+                if session_steps > 1:
+                    measured.append(seconds)
+                step_avg = seconds if session_steps == 1 else 0.9 * step_avg + 0.1 * seconds
+                if not self.planned and self.step + 1 >= calibrate and len(measured) >= 3:
+                    self._plan(measured)  # before the scheduler computes the next step's rate
+                    bar.total = self.total_steps
+                    bar.refresh()
                 with warnings.catch_warnings():  # a skipped (non-finite) step leaves optimizer.step() out
                     warnings.simplefilter("ignore", UserWarning)
                     self.scheduler.step()
                 self.step += 1
                 self.batch_in_epoch += 1
-                now = time.perf_counter()
-                rate = size / max(now - tick, 1e-9)
-                tick = now
+                rate = size / max(seconds, 1e-9)
                 if self.step % cfg["log"]["every"] == 0 or self.step == self.total_steps:
                     full = {"step": self.step, "epoch": self.epoch, "lr": lr, **row, "samples_per_s": rate}
                     self.logger.train_step({**full, "skipped": self.skipped})
                 bar.update()
+                left = {"left": format_duration(self._time_left(step_avg))} if self.planned else {}
                 bar.set_postfix(
                     {k: f"{row[k]:.3f}" for k in ("total", "irl", "reg_refined", "cls", "spread") if k in row}
                     | {"samples/s": f"{rate:.1f}"}
+                    | left
                 )
                 end_of_epoch = self.batch_in_epoch >= self.sampler.num_batches
                 done = self.step >= self.total_steps
                 due = t["eval_every"] and self.step % t["eval_every"] == 0
                 if due or (end_of_epoch and not t["eval_every"]) or done:
+                    tock = time.perf_counter()
                     self._validate()
+                    self._val_seconds = time.perf_counter() - tock
                     last_eval = self.step
+                    if self.info.is_main:
+                        tqdm.write(self._progress_line(step_avg), file=sys.stderr)
+                self.elapsed = base_elapsed + (time.perf_counter() - start)
                 if self.step % t["checkpoint_every"] == 0 or end_of_epoch or done:
                     self._save("last.pt")
                 if done:
                     break
+                tick = time.perf_counter()
             if self.batch_in_epoch >= self.sampler.num_batches:
                 self.epoch, self.batch_in_epoch = self.epoch + 1, 0
         bar.close()
@@ -415,6 +512,8 @@ class _Run:
             val_samples=len(self.splits.val),
             param_hash=parameter_hash(self.model),
             init_from=None if self.init_report is None else _init_summary(self.init_report),
+            time_budget=None if self.budget is None else self.budget.text,
+            planned_steps=self.total_steps,
         )
         if self.info.is_main:
             _write_text(self.out / "summary.json", json.dumps(result.__dict__, indent=1))
