@@ -325,7 +325,9 @@ class HighwayConfig:
                 "raise episode_seconds or lower history_seconds/future_seconds"
             )
         if not (isinstance(self.lane_speed_limit_prob, int | float) and 0.0 <= self.lane_speed_limit_prob <= 1.0):
-            raise ValueError(f"HighwayConfig.lane_speed_limit_prob must lie in [0, 1], got {self.lane_speed_limit_prob!r}")
+            raise ValueError(
+                f"HighwayConfig.lane_speed_limit_prob must lie in [0, 1], got {self.lane_speed_limit_prob!r}"
+            )
         if not 0.0 <= self.maneuver_focal_prob <= 1.0:
             raise ValueError(f"HighwayConfig.maneuver_focal_prob must lie in [0, 1], got {self.maneuver_focal_prob!r}")
         self._validate_mix()

@@ -240,7 +240,9 @@ class Scene:
         )
         suffix = "-mirrored"
         was = bool(self.metadata.get("mirrored", False))
-        sid = self.scenario_id[: -len(suffix)] if was and self.scenario_id.endswith(suffix) else self.scenario_id + suffix
+        sid = self.scenario_id + suffix
+        if was and self.scenario_id.endswith(suffix):
+            sid = self.scenario_id[: -len(suffix)]
         return replace(
             self,
             scenario_id=sid,
