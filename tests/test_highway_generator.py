@@ -242,7 +242,8 @@ def test_mirrored_scene_is_the_other_traffic_side():
         np.testing.assert_allclose(m.velocities, b.velocities)
         np.testing.assert_allclose(wrap_angle(m.headings - b.headings)[b.valid], 0.0, atol=1e-9)
         for la, lb in zip(m.map.lanes, b.map.lanes, strict=True):
-            assert (la.lane_id, la.left_neighbor, la.right_neighbor) == (lb.lane_id, lb.left_neighbor, lb.right_neighbor)
+            sides = (la.lane_id, la.left_neighbor, la.right_neighbor)
+            assert sides == (lb.lane_id, lb.left_neighbor, lb.right_neighbor)
             np.testing.assert_allclose(la.centerline, lb.centerline)
         back = m.mirrored()  # an involution: the original scene, id and all
         assert back.scenario_id == a.scenario_id and not back.metadata["mirrored"]
