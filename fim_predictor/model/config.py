@@ -32,6 +32,7 @@ Reasoner = Literal["none", "cross_attention", "qirl"]
 Head = Literal["mlp", "mamba", "bimamba"]
 Anchor = Literal["none", "cv", "grt", "blend"]
 Clustering = Literal["kmeans", "nms"]
+FixedMode = Literal["none", "cv", "lane"]
 
 
 @dataclass
@@ -214,6 +215,14 @@ class DecoderConfig:
         member_weights: The refinement starts each mode from a learned weighting of its cluster's proposals
             (:class:`~fim_predictor.model.member_weights.MemberWeights`; equal weights = the K-means mean) instead
             of the plain mean, and adds its offsets to that.
+        fixed_mode: One of the ``K`` modes is not learned but a fixed candidate, so that on steady driving one mode
+            is exactly as close as the simple extrapolation: ``"lane"`` the target's current speed along its lane
+            (the straightest branch of :func:`~fim_predictor.model.anchors.lane_anchors`; straight where no lane
+            matches), ``"cv"`` the straight constant-velocity extrapolation, ``"none"`` (default) all ``K`` modes
+            from the clustering. The candidate is the last mode; the clustering then makes ``K - 1`` modes, the
+            candidate's trajectory gets no learned offset, and its probability comes from the same score head as
+            the others' (its features are a learned embedding plus the mean proposal feature, its share the
+            proposals nearer to it than to every cluster mean).
         proposal_context_attention: Proposal queries also cross-attend to the context tokens (always on for
             ``reasoner="none"``, where it is their only input).
         kmeans_iterations: Lloyd iterations of the clustering (fixed, deterministic).
@@ -271,6 +280,7 @@ class DecoderConfig:
     refine_layers: int = 1
     refine_pose_bias: bool = False
     member_weights: bool = False
+    fixed_mode: FixedMode = "none"
     proposal_context_attention: bool = True
     kmeans_iterations: int = 10
     clustering: Clustering = "kmeans"
@@ -299,6 +309,10 @@ class DecoderConfig:
             raise ValueError("kmeans_iterations and refine_layers must be >= 0")
         if self.clustering not in ("kmeans", "nms"):
             raise ValueError(f"clustering must be 'kmeans' or 'nms', got {self.clustering!r}")
+        if self.fixed_mode not in ("none", "cv", "lane"):
+            raise ValueError(f"fixed_mode must be 'none', 'cv' or 'lane', got {self.fixed_mode!r}")
+        if self.fixed_mode != "none" and self.num_modes < 2:
+            raise ValueError("fixed_mode needs num_modes >= 2 (one fixed candidate beside the learned modes)")
         if not (math.isfinite(self.score_temperature) and self.score_temperature > 0):
             raise ValueError(f"score_temperature must be a finite number > 0, got {self.score_temperature}")
         if not self.nms_radius > 0:

@@ -22,6 +22,7 @@ from fim_predictor.model.config import FiMConfig
 from fim_predictor.model.context_encoder import Context, ContextEncoder, agent_poses, lane_poses
 from fim_predictor.model.contract import check_compatible
 from fim_predictor.model.cross_attention_reasoner import CrossAttentionReasoner
+from fim_predictor.model.fixed_mode import FixedModeToken, shares_with_candidate
 from fim_predictor.model.grid_queries import GridQueries
 from fim_predictor.model.lane_scores import LANE_SCORE_FEATURES, lane_relation
 from fim_predictor.model.map_encoder import MapEncoder
@@ -167,6 +168,7 @@ class FiMModel(nn.Module):
                 **attention,
             )
         self.member_weights = MemberWeights(c) if dec.refinement and dec.member_weights else None
+        self.fixed_mode_token = FixedModeToken(c) if dec.fixed_mode != "none" else None
         self.proposal_score_head = None
         if not dec.refinement:
             self.proposal_score_head = ScoreHead(c, relative=dec.relative_scores, lane_features=lane_features)
@@ -223,6 +225,15 @@ class FiMModel(nn.Module):
             return cv_anchor(batch)[:, None]  # [B, 1, Tf, 2]
         lanes = lane_anchors(batch) if lanes is None else lanes  # [B, M, Tf, 2]
         return lanes[:, :1] if grt is None else nearest_paths(lanes, grt)  # [B, 1 or L, Tf, 2]
+
+    def fixed_candidate(self, batch: Batch, *, lanes: torch.Tensor | None = None) -> torch.Tensor | None:
+        """``[B, 1, Tf, 2]`` the fixed candidate mode of ``decoder.fixed_mode`` (no gradient), or None."""
+        kind = self.config.decoder.fixed_mode
+        if kind == "none":
+            return None
+        if kind == "cv":
+            return cv_anchor(batch)[:, None]  # [B, 1, Tf, 2]
+        return (lane_anchors(batch) if lanes is None else lanes)[:, :1]  # [B, 1, Tf, 2]
 
     def mode_lane_relation(
         self, batch: Batch, modes: torch.Tensor, *, lanes: torch.Tensor | None = None
@@ -290,7 +301,8 @@ class FiMModel(nn.Module):
             if cfg.decoder.grt_query and reasoning is not None and reasoning.positions is not None:
                 path = self.grt_paths(batch, reasoning)  # [B, L, Tf, 2]
             dec = cfg.decoder
-            lanes = lane_anchors(batch) if dec.lane_anchor or dec.lane_scores else None  # [B, M, Tf, 2], once
+            uses_lanes = dec.lane_anchor or dec.lane_scores or dec.fixed_mode == "lane"
+            lanes = lane_anchors(batch) if uses_lanes else None  # [B, M, Tf, 2], once
             anchor = self.anchors(batch, reasoning, path, lanes=lanes)  # [B, L or 1, Tf, 2] or None
             proposals = self.proposal_decoder(context, reasoning, anchor=anchor, path=path)  # [B, L, Tf, 2], [B, L, C]
         with record_function("fim/clustering"):
@@ -299,25 +311,37 @@ class FiMModel(nn.Module):
                 all_props = all_props + anchor.to(all_props.dtype)  # [B, L, Tf, 2]
             b, n, tf, _ = all_props.shape
             flat = all_props.reshape(b, n, tf * 2)  # [B, L, 2 Tf]
+            fixed = self.fixed_candidate(batch, lanes=lanes)  # [B, 1, Tf, 2] or None
+            k = cfg.decoder.num_modes - (fixed is not None)  # modes the clustering makes
             if cfg.decoder.clustering == "nms":
-                clusters = nms_clusters(flat, cfg.decoder.num_modes, radius=cfg.decoder.nms_radius)
+                clusters = nms_clusters(flat, k, radius=cfg.decoder.nms_radius)
             else:
-                clusters = kmeans(flat, cfg.decoder.num_modes, iterations=cfg.decoder.kmeans_iterations)
-            k = cfg.decoder.num_modes
-            centres = clusters.means.view(b, k, tf, 2)  # [B, K, Tf, 2]
-            features = clusters.average(proposals.features)  # [B, K, C]
-            fraction = clusters.sizes.to(centres.dtype) / n  # [B, K]
+                clusters = kmeans(flat, k, iterations=cfg.decoder.kmeans_iterations)
+            centres = clusters.means.view(b, k, tf, 2)  # [B, K', Tf, 2]
+            features = clusters.average(proposals.features)  # [B, K', C]
+            sizes = clusters.sizes  # [B, K']
+            if fixed is not None:  # the candidate is the last mode (decoder.fixed_mode)
+                fixed = fixed.to(centres.dtype)  # [B, 1, Tf, 2]
+                sizes = shares_with_candidate(flat, clusters.means, fixed.reshape(b, 1, tf * 2))  # [B, K]
+                centres = torch.cat([centres, fixed], dim=1)  # [B, K, Tf, 2]
+                features = torch.cat([features, self.fixed_mode_token(proposals.features)], dim=1)  # [B, K, C]
+            fraction = sizes.to(centres.dtype) / n  # [B, K]
         if self.mode_decoder is not None:
             with record_function("fim/refinement"):
                 base = centres.detach()  # [B, K, Tf, 2]
                 if self.member_weights is not None:
                     member_logits = self.member_weights.scores(proposals.features.detach())  # [B, L]
-                    base = self.member_weights(all_props, member_logits, clusters.weights)  # [B, K, Tf, 2]
+                    base = self.member_weights(all_props, member_logits, clusters.weights)  # [B, K', Tf, 2]
+                    if fixed is not None:
+                        base = torch.cat([base, fixed], dim=1)  # [B, K, Tf, 2]
                 queries = self.trajectory_queries(base, features, context)  # [B, K, Tf, C]
             with record_function("fim/mode_decoder"):  # scope fim/mamba inside
                 lane = self.mode_lane_relation(batch, base, lanes=lanes)  # [B, K, G] or None
                 modes = self.mode_decoder(queries, fraction, lane)  # offsets [B, K, Tf, 2], logits [B, K]
-                trajectories = base + modes.offsets  # [B, K, Tf, 2]
+                offsets = modes.offsets  # [B, K, Tf, 2]
+                if fixed is not None:  # the fixed candidate is exact: no learned offset
+                    offsets = torch.cat([offsets[:, :-1], torch.zeros_like(offsets[:, -1:])], dim=1)
+                trajectories = base + offsets  # [B, K, Tf, 2]
                 logits = modes.logits  # [B, K]
         else:
             with record_function("fim/mode_decoder"):
@@ -337,7 +361,7 @@ class FiMModel(nn.Module):
             logits=logits,
             proposals=centres,
             all_proposals=all_props,
-            cluster_sizes=clusters.sizes,
+            cluster_sizes=sizes,
             reward=None if reasoning is None else reasoning.reward,
             grt_cells=None if reasoning is None else reasoning.cells,
             grt_positions=None if reasoning is None else reasoning.positions,
