@@ -85,6 +85,7 @@ DEFAULTS: dict[str, Any] = {
         "nan_policy": "error",  # error | skip
         "max_skipped": 10,  # with nan_policy=skip: stop after this many skipped steps
         "threads": None,  # torch intra-op threads (None = torch's default)
+        "precision": "fp32",  # fp32 | bf16 | auto (bf16 autocast where the CPU/GPU has it; training/precision.py)
         "init_from": None,  # checkpoint to initialise the weights from (name + shape match; fine-tuning)
     },
     "log": {"tensorboard": True, "csv": True, "progress": True, "every": 1},
@@ -98,6 +99,7 @@ _CHOICES = {
     "optim.schedule": ("cosine", "piecewise", "constant"),
     "train.best_mode": ("min", "max"),
     "train.nan_policy": ("error", "skip"),
+    "train.precision": ("fp32", "bf16", "auto"),
 }
 
 

@@ -54,6 +54,7 @@ from fim_predictor.training.data import EpochBatches, build_loader, prepare_spli
 from fim_predictor.training.ema import WeightAverage
 from fim_predictor.training.evaluation import validate
 from fim_predictor.training.logs import RunLogger
+from fim_predictor.training.precision import autocast, resolve_precision
 from fim_predictor.training.schedule import lr_factor
 from fim_predictor.training.state import InitReport, capture_rng, init_from_checkpoint, restore_rng, step_seed
 
@@ -159,6 +160,12 @@ class _Run:
         if t["threads"]:
             torch.set_num_threads(int(t["threads"]))
         self.info, self.device = dist_utils.setup(t["device"])
+        try:
+            self.precision = resolve_precision(t["precision"], self.device)
+        except ValueError as error:
+            raise ConfigError(str(error)) from error
+        if self.info.is_main and t["precision"] != self.precision:
+            print(f"train.precision={t['precision']}: training in {self.precision}", file=sys.stderr)
         self.out = Path(config["out"])
         self.model_config = model_config(config)
         self.ks = [int(k) for k in t["metrics_k"]]
@@ -339,8 +346,9 @@ class _Run:
         generator = torch.Generator(device=self.device).manual_seed(seed)
         batch = batch.to(self.device)
         self.optimizer.zero_grad(set_to_none=True)
-        out = self.ddp(batch, generator=generator)
-        losses = self.model.loss(batch, out)
+        with autocast(self.precision, self.device):  # train.precision; the IRL solve stays in float32
+            out = self.ddp(batch, generator=generator)
+            losses = self.model.loss(batch, out)
         terms = torch.stack([getattr(losses, n).detach().float() for n in LOSS_TERMS])
         bad = (~torch.isfinite(terms)).any().float()[None]
         reduced = dist_utils.sum_across(torch.cat([torch.nan_to_num(terms, nan=0.0, posinf=0.0), bad]))
