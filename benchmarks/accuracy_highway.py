@@ -309,7 +309,11 @@ class Row:
 
 
 def sample_groups(batch: Batch) -> dict[str, np.ndarray]:
-    """``{group: [B] bool}``: ``all``, each scenario type, ``maneuver`` / ``lane_change`` / ``turn`` / ``none``."""
+    """``{group: [B] bool}``: ``all``, each scenario type, ``maneuver`` / ``lane_change`` / ``turn`` / ``none``.
+
+    Where the samples hold both traffic sides (mirrored scenes, id suffix ``-mirrored``, are left-hand traffic):
+    ``right-hand``, ``left-hand`` and every scenario type on each side (``"roundabout-v0 left-hand"``).
+    """
     labels = maneuver_labels(batch)
     groups = {"all": np.ones(len(batch), bool)}
     for name in sorted(set(labels.scenario)):
@@ -318,6 +322,12 @@ def sample_groups(batch: Batch) -> dict[str, np.ndarray]:
     groups["lane_change"] = labels.lane_change
     groups["turn"] = labels.turn
     groups["no_maneuver"] = ~labels.maneuver
+    left = np.asarray([sid.endswith("-mirrored") for sid in batch.scenario_id])
+    if left.any():  # a corpus with both traffic sides (HighwayConfig.both_sides): each side, and each type per side
+        for side, on in (("right-hand", ~left), ("left-hand", left)):
+            groups[side] = on
+            for name in sorted(set(labels.scenario)):
+                groups[f"{name} {side}"] = on & (labels.scenario == name)
     return groups
 
 

@@ -107,6 +107,41 @@ def test_lane_speed_recipe_gives_lanes_their_own_limits():
     assert highway_config(others[0].options["train"], "highway-v0", 30.0).lane_speed_limit is None
 
 
+def test_broad_recipe_covers_every_type_with_traffic_on_both_sides():
+    recipe = bench.load_recipe(bench.ROOT / "configs" / "bench_highway_broad.yaml")
+    types = {"highway", "merge", "roundabout", "intersection", "exit", "two", "u"}
+    for split in bench.SPLITS:
+        opts = recipe.options[split]
+        assert {e.split("-")[0] for e in opts.env_ids} == types
+        assert all(n > 0 for n in opts.env_episodes), split
+        for env_id in opts.env_ids:
+            config = highway_config(opts, env_id, opts.episode_seconds)
+            assert config.both_sides and config.maneuver_focal_prob == 0.5 and config.lane_speed_limit_prob == 0.3
+    others = [p for p in bench.ROOT.glob("configs/bench_highway_*.yaml") if p.name != "bench_highway_broad.yaml"]
+    used = {bench.load_recipe(p).options[s].seed for p in others for s in bench.SPLITS}
+    assert not used & {recipe.options[s].seed for s in bench.SPLITS}  # its scenes are its own
+
+
+def test_groups_split_the_traffic_sides(tmp_path):
+    recipe = bench.load_recipe(
+        write_recipe(
+            tmp_path,
+            highway={**TINY["highway"], "overrides": {"*": {**TINY["highway"]["overrides"]["*"], "both_sides": True}}},
+        ),
+        tmp_path / "out",
+    )
+    bench.build_split(recipe, "test", workers=1, progress=False)
+    test = ShardDataset(bench.split_dir(recipe, "test"))
+    from fim_predictor.data.dataset import collate_samples
+
+    batch = collate_samples([test[i] for i in range(len(test))])
+    groups = bench.sample_groups(batch)
+    assert groups["left-hand"].sum() == groups["right-hand"].sum() == len(batch) // 2
+    assert not (groups["left-hand"] & groups["right-hand"]).any()
+    both = groups["merge-v0 left-hand"] | groups["merge-v0 right-hand"]
+    np.testing.assert_array_equal(both, groups["merge-v0"])
+
+
 def test_build_view_baselines_and_tables(corpus, tmp_path):
     recipe, summaries = corpus
     test = ShardDataset(bench.split_dir(recipe, "test"))
