@@ -79,14 +79,27 @@ def worker(root: Path, scenes: int, overrides: list[str], cold_cache: bool = Fal
         anchors = None
     lane_cache = getattr(anchors, "LANE_CACHE", None)
 
+    precision = config["train"].get("precision", "fp32")  # configs of code before train.precision have none
+    if precision != "fp32":
+        from fim_predictor.training.precision import autocast, resolve_precision
+
+        precision = resolve_precision(precision, torch.device("cpu"))
+    else:
+        import contextlib
+
+        def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
+            return contextlib.nullcontext()
+
     def step() -> None:
         nonlocal count
         if cold_cache and lane_cache is not None:
             lane_cache.clear()
         batch = batches[count % len(batches)]
         opt.zero_grad(set_to_none=True)
-        out = model(batch, generator=torch.Generator().manual_seed(count))
-        model.loss(batch, out).total.backward()
+        with autocast(precision, torch.device("cpu")):
+            out = model(batch, generator=torch.Generator().manual_seed(count))
+            loss = model.loss(batch, out).total
+        loss.backward()
         torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.grad is not None], clip)
         opt.step()
         count += 1
@@ -95,7 +108,13 @@ def worker(root: Path, scenes: int, overrides: list[str], cold_cache: bool = Fal
     grid = model_cfg.grid
     code = str(Path(fim_predictor.__file__).parents[1])
     grid_size = [grid.height, grid.width, grid.resolution]
-    info = {"code": code, "batch_size": size, "threads": torch.get_num_threads(), "grid": grid_size}
+    info = {
+        "code": code,
+        "batch_size": size,
+        "threads": torch.get_num_threads(),
+        "grid": grid_size,
+        "precision": precision,
+    }
     print(json.dumps(info), flush=True)
     for line in sys.stdin:
         n = int(line.split()[1])
