@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 from test_model_support import one_torch_thread  # noqa: F401 (autouse fixture)
 from test_train_config import REPO, tiny_yaml
+from test_train_run import build_tiny_cache
 
 from fim_predictor.checkpoint import load_checkpoint
 from fim_predictor.training import ConfigError, load_config, train
@@ -100,10 +101,7 @@ def test_format_duration() -> None:
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("hw_budget")
-    cfg = load_config(tiny_yaml(root / "c.yaml", root / "run0", root / "cache"), ["train.max_steps=1"])
-    train(cfg)
-    return root / "cache"
+    return build_tiny_cache(tmp_path_factory.mktemp("hw_budget"))
 
 
 def _lrs(rows: list[dict[str, str]]) -> list[float]:

@@ -26,13 +26,17 @@ from fim_predictor.training.trainer import LOSS_TERMS
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory) -> Path:
-    """A highway-env cache (24 train / 8 val scenes) built once for every run of this module."""
-    root = tmp_path_factory.mktemp("hw")
+def build_tiny_cache(root: Path) -> Path:
+    """The tiny config's highway-env cache (24 train / 8 val scenes) built under ``root`` by a one-step run."""
     cfg = load_config(tiny_yaml(root / "c.yaml", root / "run0", root / "cache"), ["train.max_steps=1"])
     train(cfg)
     return root / "cache"
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> Path:
+    """A highway-env cache built once for every run of this module."""
+    return build_tiny_cache(tmp_path_factory.mktemp("hw"))
 
 
 def _config(tmp_path: Path, cache: Path, *sets: str, name: str = "run", **train_keys: object) -> dict:
