@@ -21,6 +21,8 @@ that cache before each step of ``now``, which is what the first epoch costs.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import json
 import os
 import statistics
@@ -80,15 +82,12 @@ def worker(root: Path, scenes: int, overrides: list[str], cold_cache: bool = Fal
     lane_cache = getattr(anchors, "LANE_CACHE", None)
 
     precision = config["train"].get("precision", "fp32")  # configs of code before train.precision have none
+    autocast_step = contextlib.nullcontext
     if precision != "fp32":
         from fim_predictor.training.precision import autocast, resolve_precision
 
         precision = resolve_precision(precision, torch.device("cpu"))
-    else:
-        import contextlib
-
-        def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
-            return contextlib.nullcontext()
+        autocast_step = functools.partial(autocast, precision, torch.device("cpu"))
 
     def step() -> None:
         nonlocal count
@@ -96,7 +95,7 @@ def worker(root: Path, scenes: int, overrides: list[str], cold_cache: bool = Fal
             lane_cache.clear()
         batch = batches[count % len(batches)]
         opt.zero_grad(set_to_none=True)
-        with autocast(precision, torch.device("cpu")):
+        with autocast_step():
             out = model(batch, generator=torch.Generator().manual_seed(count))
             loss = model.loss(batch, out).total
         loss.backward()

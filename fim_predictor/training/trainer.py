@@ -62,6 +62,7 @@ __all__ = ["LOSS_TERMS", "NonFiniteLossError", "TrainResult", "parameter_hash", 
 
 LOSS_TERMS = ("total", "irl", "ogm", "reg_proposal", "reg_all", "reg_refined", "cls")
 _UNPLANNED = 2**62  # total_steps of a time-budget run before it has measured its step cost
+_PROBE_BATCHES = 2  # validation batches a time-budget run times to estimate a validation's cost
 _RESUME_SAFE_KEYS = {"out", "log", "train.epochs", "train.max_steps", "train.eval_every", "train.checkpoint_every"}
 
 
@@ -388,7 +389,7 @@ class _Run:
     # ------------------------------------------------------------------------------------------------ budget
     def _validation_seconds(self) -> float:
         """Seconds of one validation pass, from a few validation batches scaled to the split (every rank runs it)."""
-        probe = self.val[:2]
+        probe = self.val[:_PROBE_BATCHES]
         if not probe:
             return 0.0
         tick = time.perf_counter()
@@ -404,7 +405,7 @@ class _Run:
         per_step = sorted(step_seconds)[len(step_seconds) // 2]  # the median: robust to a slow step
         total = plan_steps(
             budget_seconds=self.budget.seconds,
-            elapsed_seconds=self.elapsed + val_seconds * 2 / max(1, len(self.val)),
+            elapsed_seconds=self.elapsed + val_seconds * len(self.val[:_PROBE_BATCHES]) / max(1, len(self.val)),
             steps_done=self.step + 1,
             seconds_per_step=per_step,
             seconds_per_validation=val_seconds,
