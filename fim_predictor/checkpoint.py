@@ -46,6 +46,7 @@ from fim_predictor.model.fim import FiMModel
 __all__ = [
     "DEFAULT_CHECKPOINT",
     "FORMAT",
+    "SHIPPED",
     "Checkpoint",
     "CheckpointError",
     "CheckpointWriteError",
@@ -78,9 +79,14 @@ _SUB_CONFIGS: dict[str, type] = {
     "loss": LossConfig,
 }
 
-_ASSET = Path(__file__).resolve().parent / "assets" / "fim_highway.pt"
+_ASSETS = Path(__file__).resolve().parent / "assets"
+SHIPPED: dict[str, Path] = {"highway": _ASSETS / "fim_highway.pt", "real": _ASSETS / "fim_real.pt"}
+"""The shipped checkpoints by name (``--checkpoint highway``, ``load_predictor("real")``): ``highway`` trained on
+highway-env scenes (``configs/highway_broad.yaml``), ``real`` fine-tuned from it on the pooled real 10 Hz datasets
+(``configs/real.yaml``, ``benchmarks/accuracy_real.py --pooled``). A name whose file the package lacks is refused."""
+_ASSET = SHIPPED["highway"]
 DEFAULT_CHECKPOINT: Path | None = _ASSET if _ASSET.is_file() else None
-"""The shipped pretrained highway-env checkpoint, or None when the package carries none."""
+"""The shipped pretrained highway-env checkpoint (``SHIPPED["highway"]``), or None when the package carries none."""
 
 
 class CheckpointError(ValueError):

@@ -79,7 +79,11 @@ def make_parser() -> argparse.ArgumentParser:
         description="Evaluate a FiM checkpoint on a built dataset split against constant velocity.",
         epilog="example: fim evaluate --checkpoint runs/highway/best.pt --data data/highway --split val --out m.json",
     )
-    p.add_argument("--checkpoint", default="default", help="checkpoint file, or 'default' for the shipped model")
+    p.add_argument(
+        "--checkpoint",
+        default="default",
+        help="checkpoint file, or a shipped one: 'default' (= 'highway'), 'highway', 'real'",
+    )
     p.add_argument("--data", required=True, help="dataset folder built by `fim data build` (holds index.json)")
     p.add_argument("--split", help="sub-folder of --data to evaluate (e.g. val); default: --data itself")
     p.add_argument("--k", type=int, default=6, help="top-k of the Argoverse metrics (default 6)")

@@ -76,10 +76,14 @@ def resolve_device(name: str | torch.device = "auto") -> torch.device:
 
 
 def resolve_checkpoint(value: str | os.PathLike[str] | None) -> Path:
-    """The checkpoint file: a path, or the shipped one for ``None`` / ``"default"``.
+    """The checkpoint file: a path, the shipped default for ``None`` / ``"default"``, or a shipped one by name.
+
+    Names are the keys of :data:`fim_predictor.checkpoint.SHIPPED` (``"highway"``, ``"real"``); a file of that
+    name in the working directory is taken as a path (it wins over the name).
 
     Raises:
-        FileNotFoundError: If the default is asked for and the package ships none, or the path does not exist.
+        FileNotFoundError: If the default or a named checkpoint is asked for and the package ships none, or the path
+            does not exist.
     """
     from fim_predictor import checkpoint
 
@@ -88,8 +92,14 @@ def resolve_checkpoint(value: str | os.PathLike[str] | None) -> Path:
             raise FileNotFoundError(f"this installation ships no pretrained checkpoint; {TRAIN_HINT}")
         return Path(checkpoint.DEFAULT_CHECKPOINT)
     path = Path(value)
+    if not path.is_file() and str(value) in checkpoint.SHIPPED:
+        shipped = checkpoint.SHIPPED[str(value)]
+        if not shipped.is_file():
+            raise FileNotFoundError(f"this installation ships no {value!r} checkpoint ({shipped}); {TRAIN_HINT}")
+        return shipped
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist; {TRAIN_HINT}")
+        names = ", ".join(sorted(checkpoint.SHIPPED))
+        raise FileNotFoundError(f"checkpoint {path} does not exist (nor is it a shipped name: {names}); {TRAIN_HINT}")
     return path
 
 

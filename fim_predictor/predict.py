@@ -131,7 +131,11 @@ def make_parser() -> argparse.ArgumentParser:
         epilog="example: fim predict --checkpoint best.pt scenario_X.parquet --out-json p.json --out-png p.png",
     )
     p.add_argument("scene", help=f"scene file: {', '.join(f'{k} ({v})' for k, v in SUFFIXES.items())}")
-    p.add_argument("--checkpoint", default="default", help="checkpoint file, or 'default' for the shipped model")
+    p.add_argument(
+        "--checkpoint",
+        default="default",
+        help="checkpoint file, or a shipped one: 'default' (= 'highway'), 'highway', 'real'",
+    )
     p.add_argument(
         "--map",
         help="AV2: the log_map_archive JSON (default: next to the parquet); AV1: the map folder; "

@@ -45,6 +45,9 @@ DEFAULTS: dict[str, Any] = {
         "val": None,  # shards: the validation split's folder
         "cache_shards": 64,  # shards kept in memory per process (samples are shuffled within such blocks)
         "sample": {},  # SampleConfig overrides the model does not fix (max_agents, max_lanes, radii, ...)
+        # training samples whose history is cut to a random length (training/augment.py), and the fewest steps kept
+        "history_truncation": 0.0,
+        "min_history": 1,
         "highway": {
             "env_ids": ["highway-v0", "merge-v0", "roundabout-v0", "intersection-v0"],
             "train_scenes": 300,
@@ -87,13 +90,14 @@ DEFAULTS: dict[str, Any] = {
         "threads": None,  # torch intra-op threads (None = torch's default)
         "precision": "fp32",  # fp32 | bf16 | auto (bf16 autocast where the CPU/GPU has it; training/precision.py)
         "init_from": None,  # checkpoint to initialise the weights from (name + shape match; fine-tuning)
+        "patience": None,  # early stopping: validations without a new best after which the run ends (None = off)
     },
     "log": {"tensorboard": True, "csv": True, "progress": True, "every": 1},
 }
 
 _NULLABLE_ANY = {"data.train", "data.val", "data.highway.cache", "train.time_budget"}
 _NULLABLE_STR = {"train.init_from"}
-_NULLABLE_INT = {"train.eval_every", "train.threads", "train.max_steps", "train.val_batch_size"}
+_NULLABLE_INT = {"train.eval_every", "train.threads", "train.max_steps", "train.val_batch_size", "train.patience"}
 _CHOICES = {
     "data.source": ("highway", "shards"),
     "optim.schedule": ("cosine", "piecewise", "constant"),
@@ -129,6 +133,8 @@ class _Range:
 # later (grad_clip=NaN turned clipping off, min_lr_ratio=NaN gave lr=NaN).
 _RANGES: dict[str, _Range] = {
     "data.cache_shards": _Range(1),
+    "data.history_truncation": _Range(0, 1),
+    "data.min_history": _Range(1),
     "data.highway.seed": _Range(0),
     "data.highway.episode_seconds": _Range(0, open_low=True),
     "data.highway.workers": _Range(1),
@@ -152,6 +158,7 @@ _RANGES: dict[str, _Range] = {
     "train.num_workers": _Range(0),
     "train.max_skipped": _Range(0),
     "train.threads": _Range(1),
+    "train.patience": _Range(1),
     "log.every": _Range(1),
 }
 

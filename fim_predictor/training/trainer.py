@@ -22,6 +22,11 @@ step count after the first few steps (measured step and validation costs) and th
 checkpoint, so a resumed run follows the same schedule. The progress bar (and, without it, the line printed at
 each validation) shows the time elapsed and the time left.
 
+Early stopping (``train.patience``): a run ends once that many validations in a row brought no new best of
+``train.best_metric``; the count is kept in every checkpoint, so a resumed run stops where an uninterrupted one does.
+History truncation (``data.history_truncation``, ``data.min_history``; :mod:`~fim_predictor.training.augment`) cuts
+the history of some training samples to a random length, drawn from the step's seed.
+
 Files in the run folder (rank 0 only): ``config.yaml`` (the resolved config), ``last.pt``, ``best.pt``,
 ``train_log.csv``, ``val_log.csv``, ``tensorboard/``, ``summary.json``, ``init_from.json`` (warm starts), and for
 highway-env ``data/``.
@@ -48,6 +53,7 @@ from fim_predictor.metrics import ArgoverseAccumulator, mode_diversity
 from fim_predictor.model.fim import FiMModel
 from fim_predictor.submissions._io import atomic_write
 from fim_predictor.training import distributed as dist_utils
+from fim_predictor.training.augment import truncate_history
 from fim_predictor.training.budget import Budget, calibration_steps, format_duration, parse_budget, plan_steps
 from fim_predictor.training.config import ConfigError, dump, model_config
 from fim_predictor.training.data import EpochBatches, build_loader, prepare_splits, val_batches
@@ -62,6 +68,7 @@ __all__ = ["LOSS_TERMS", "NonFiniteLossError", "TrainResult", "parameter_hash", 
 
 LOSS_TERMS = ("total", "irl", "ogm", "reg_proposal", "reg_all", "reg_refined", "cls")
 _UNPLANNED = 2**62  # total_steps of a time-budget run before it has measured its step cost
+_TRUNCATION_SEED = 0x5EED_C07  # mixed into a step's seed for the history-truncation generator
 _PROBE_BATCHES = 2  # validation batches a time-budget run times to estimate a validation's cost
 _RESUME_SAFE_KEYS = {"out", "log", "train.epochs", "train.max_steps", "train.eval_every", "train.checkpoint_every"}
 
@@ -87,6 +94,7 @@ class TrainResult:
     init_from: dict[str, Any] | None = None
     time_budget: str | None = None
     planned_steps: int = 0
+    stopped_early: bool = False
 
 
 def resolve_resume(resume: str | None, out: Path) -> Path | None:
@@ -188,7 +196,14 @@ class _Run:
         self.resume_path = path
         init = t["init_from"]
         if init and self.checkpoint is None and not Path(init).is_file():  # fail before building any data
-            raise CheckpointError(f"train.init_from: {init} does not exist (expected a FiM checkpoint file)")
+            from fim_predictor.checkpoint import SHIPPED
+
+            if init not in SHIPPED or not SHIPPED[init].is_file():
+                raise CheckpointError(
+                    f"train.init_from: {init} does not exist (expected a FiM checkpoint file or a shipped name: "
+                    f"{', '.join(n for n, p in SHIPPED.items() if p.is_file())})"
+                )
+            t["init_from"] = str(SHIPPED[init])  # the file, in config.yaml and init_from.json
 
     # ----------------------------------------------------------------------------------------------- setup
     def prepare(self) -> None:
@@ -245,6 +260,7 @@ class _Run:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, factor)
         self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
         self.best: float | None = None
+        self.stale = 0  # validations since the last new best (train.patience)
         self.metrics: dict[str, float] = {}
         if self.checkpoint is not None:
             self._restore(self.checkpoint)
@@ -279,6 +295,7 @@ class _Run:
         self.batch_in_epoch = int(data.get("batch", 0))
         self.skipped = int(data.get("skipped", 0))
         self.best = data.get("best")
+        self.stale = int(data.get("stale", 0))
         self.metrics = dict(ck.metrics or {})
         self.elapsed = float(data.get("elapsed", 0.0))
         if self.budget is not None and self.budget.seconds is not None and data.get("planned_steps"):
@@ -287,6 +304,11 @@ class _Run:
             warnings.warn(
                 "resuming with another number of ranks: the data order is not an exact continuation", stacklevel=2
             )
+
+    def _patience_spent(self) -> bool:
+        """Early stopping: ``train.patience`` validations in a row brought no new best."""
+        patience = self.config["train"]["patience"]
+        return patience is not None and self.stale >= patience
 
     # ----------------------------------------------------------------------------------------- checkpoints
     def _save(self, name: str) -> None:
@@ -312,6 +334,7 @@ class _Run:
                 "world_size": self.info.world_size,
                 "steps_per_epoch": self.sampler.num_batches,
                 "best": self.best,
+                "stale": self.stale,
                 "skipped": self.skipped,
                 "elapsed": self.elapsed,
                 "planned_steps": self.total_steps if self.planned else None,
@@ -338,6 +361,9 @@ class _Run:
         sign = 1.0 if t["best_mode"] == "min" else -1.0
         if math.isfinite(value) and (self.best is None or sign * value < sign * self.best):
             self.best = value
+            self.stale = 0
+        else:
+            self.stale += 1
             self._save("best.pt")
         if self.info.is_main:
             shown = {k: round(v, 4) for k, v in self.metrics.items() if not k.endswith(("count", "excluded"))}
@@ -349,6 +375,14 @@ class _Run:
         seed = step_seed(t["seed"], self.step, self.info.rank)
         torch.manual_seed(seed)
         generator = torch.Generator(device=self.device).manual_seed(seed)
+        data = self.config["data"]
+        if data["history_truncation"] > 0:  # its own CPU generator: the model's random draws stay as without it
+            batch = truncate_history(
+                batch,
+                probability=data["history_truncation"],
+                min_steps=data["min_history"],
+                generator=torch.Generator().manual_seed(seed ^ _TRUNCATION_SEED),
+            )
         batch = batch.to(self.device, non_blocking=self.pin)  # from page-locked memory: queued, not waited for
         self.optimizer.zero_grad(set_to_none=True)
         with autocast(self.precision, self.device):  # train.precision; the IRL solve stays in float32
@@ -461,7 +495,7 @@ class _Run:
         measured: list[float] = []  # seconds of this session's training steps, the first left out (one-off costs)
         self._val_seconds = 0.0
         step_avg, session_steps = 0.0, 0
-        while self.step < self.total_steps:
+        while self.step < self.total_steps and not self._patience_spent():
             batches = self.sampler.batches(self.epoch, self.batch_in_epoch)
             loader = build_loader(self.splits.train, batches, num_workers=t["num_workers"], pin_memory=self.pin)
             tick = time.perf_counter()
@@ -504,6 +538,7 @@ class _Run:
                     self._validate()
                     self._val_seconds = time.perf_counter() - tock
                     last_eval = self.step
+                    done = done or self._patience_spent()
                     if self.info.is_main:
                         tqdm.write(self._progress_line(step_avg), file=sys.stderr)
                 self.elapsed = base_elapsed + (time.perf_counter() - start)
@@ -533,6 +568,7 @@ class _Run:
             init_from=None if self.init_report is None else _init_summary(self.init_report),
             time_budget=None if self.budget is None else self.budget.text,
             planned_steps=self.total_steps,
+            stopped_early=self._patience_spent(),
         )
         if self.info.is_main:
             _write_text(self.out / "summary.json", json.dumps(result.__dict__, indent=1))
