@@ -103,6 +103,7 @@ def test_patience_stops_and_a_resume_stops_where_it_did(tmp_path, cache) -> None
     assert summary["stopped_early"] is True and summary["step"] == result.step
     last = load_checkpoint(tmp_path / "stop" / "last.pt")
     assert last.step == result.step and last.data_state["stale"] >= 2
+    assert load_checkpoint(tmp_path / "stop" / "best.pt").step == 1  # the one best: the first validation
     again = train(_config(tmp_path, cache, "stop", *sets), resume="auto")
     assert again.stopped_early and again.step == result.step
     free = train(_config(tmp_path, cache, "free", "train.eval_every=1", "optim.lr=1e-12", "train.max_steps=8"))

@@ -362,9 +362,9 @@ class _Run:
         if math.isfinite(value) and (self.best is None or sign * value < sign * self.best):
             self.best = value
             self.stale = 0
+            self._save("best.pt")
         else:
             self.stale += 1
-            self._save("best.pt")
         if self.info.is_main:
             shown = {k: round(v, 4) for k, v in self.metrics.items() if not k.endswith(("count", "excluded"))}
             tqdm.write(f"step {self.step} validation: {shown}", file=sys.stderr)
