@@ -10,7 +10,7 @@ import torch
 import yaml
 from test_model_support import one_torch_thread, tiny_config  # noqa: F401 (autouse fixture)
 
-from fim_predictor.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
+from fim_predictor.checkpoint import SHIPPED, Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
 from fim_predictor.data.builder import build_dataset
 from fim_predictor.data.sources import SourceOptions
 from fim_predictor.model.fim import FiMModel
@@ -148,7 +148,15 @@ def test_cli_init_from_missing_file_fails_before_building(shards, tmp_path, caps
     root, model = shards
     code = train_main(["--config", str(_yaml(root, model, tmp_path / "run")), "--init-from", str(tmp_path / "x.pt")])
     err = capsys.readouterr().err
-    assert code == 2 and "x.pt does not exist (expected a FiM checkpoint file)" in err
+    assert code == 2 and "x.pt does not exist (expected a FiM checkpoint file or a shipped name: highway" in err
     assert not (tmp_path / "run" / "last.pt").exists()
     code = train_main(["--config", str(_yaml(root, model, tmp_path / "r2")), "--init-from", "a.pt", "--print-config"])
     assert code == 0 and "init_from: a.pt" in capsys.readouterr().out
+
+
+def test_init_from_a_shipped_name(shards, tmp_path) -> None:
+    root, model = shards
+    config = load_config(_yaml(root, model, tmp_path / "named"), ["train.init_from=highway", "train.max_steps=1"])
+    result = train(config)
+    assert result.init_from is not None and result.init_from["path"] == str(SHIPPED["highway"])
+    assert f"init_from: {SHIPPED['highway']}" in (tmp_path / "named" / "config.yaml").read_text()
