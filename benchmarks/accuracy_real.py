@@ -51,6 +51,7 @@ Usage::
     .venv/bin/python benchmarks/accuracy_real.py                              # the benchmark (~40 min)
     .venv/bin/python benchmarks/accuracy_real.py --datasets waymo,ngsim       # some datasets
     .venv/bin/python benchmarks/accuracy_real.py --quick                      # smoke run: 2 windows, 2 steps, 1 seed
+    .venv/bin/python benchmarks/accuracy_real.py --pooled [--ship]            # one model, pooled (real_pooled.py)
 
 It writes ``<out>/results.json`` and ``<out>/results.md`` (default ``runs/bench_real``). Shards are stored under a
 digest of their windows and sample settings and finished runs whose config is unchanged are reused (``--fresh``
@@ -722,11 +723,21 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--quick", action="store_true", help=f"smoke run: {QUICK_WINDOWS} windows per split, 2 steps, 1 seed"
     )
+    p.add_argument("--pooled", action="store_true", help="one model for every 10 Hz dataset: see real_pooled.py")
     return p
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Run the benchmark; returns the results (also written to ``<out>/results.json`` and ``results.md``)."""
+    """Run the benchmark; returns the results (also written to ``<out>/results.json`` and ``results.md``).
+
+    ``--pooled`` runs :mod:`benchmarks.real_pooled` instead (one model for every 10 Hz dataset) with the other
+    arguments.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--pooled" in argv:
+        from benchmarks import real_pooled
+
+        return real_pooled.main([a for a in argv if a != "--pooled"])
     args = make_parser().parse_args(argv)
     names = _dataset_names(args.datasets)
     if args.quick:

@@ -1,0 +1,52 @@
+# The real-data FiM (issue 30): the shipped highway-env model's architecture (configs/highway_broad.yaml), fine-tuned
+# from fim_predictor/assets/fim_highway.pt on the pooled real 10 Hz datasets of the shared data (Waymo Open Motion
+# TFRecord + ScenarioNet, INTERACTION, CommonRoad/NGSIM, Argoverse 2), each cut at its own history (Waymo 1.1 s,
+# INTERACTION and NGSIM 1 s, AV2 the model's 2 s of its 5 s) and padded to the model's 2 s, with 3 s of future.
+# Training cuts half the histories to a random 0.5-2 s (data.history_truncation), validates every epoch on the pooled
+# validation split (by time or by scene, never by window of one track) and stops after 3 validations without a
+# new best (train.patience); best.pt is kept, calibrated on the same split and shipped as fim_real.pt.
+# benchmarks/real_pooled.py builds the shards, fills data.train / data.val / train.seed and runs it:
+#   .venv/bin/python benchmarks/real_pooled.py                   # scratch and fine-tuned, 3 seeds, scored
+#   .venv/bin/python benchmarks/real_pooled.py --ship            # and export the seed chosen on validation
+# By hand, on shards of one's own:
+#   python -m fim_predictor.train --config configs/real.yaml --set data.train=TRAIN data.val=VAL
+out: runs/real
+model:
+  preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
+  hidden_size: 64
+  encoder: {context_layers: 2, dropout: 0.0}
+  qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
+  ogm: {base_channels: 16}
+  decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3, anchor: blend, grt_query: true,
+            lane_anchor: true, lane_scores: true, member_weights: true, fixed_mode: lane}
+data:
+  source: shards
+  train: null
+  val: null
+  sample: {max_agents: 16, max_lanes: 48}
+  history_truncation: 0.5
+  min_history: 5
+optim:
+  lr: 5.0e-4
+  weight_decay: 1.0e-2
+  schedule: cosine
+  warmup_steps: 10
+  min_lr_ratio: 0.05
+  grad_clip: 5.0
+  ema_decay: 0.9
+train:
+  epochs: 12
+  patience: 3
+  batch_size: 16
+  checkpoint_every: 100
+  best_metric: brier-minFDE_6
+  metrics_k: [6]
+  seed: 0
+  device: auto
+  threads: 1
+  num_workers: 0
+  init_from: highway
+log:
+  tensorboard: false
+  csv: true
+  progress: false

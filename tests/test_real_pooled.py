@@ -1,0 +1,82 @@
+"""benchmarks/real_pooled.py: each dataset at its own history, three-way splits kept apart, the shipping rule."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from test_model_support import one_torch_thread  # noqa: F401 (autouse fixture)
+
+from benchmarks import real_pooled as bench
+from fim_env.sample import build_sample
+from fim_predictor.checkpoint import load_checkpoint
+
+
+@pytest.fixture(scope="module")
+def splits(shared_data):
+    return {name: bench.plan_dataset(name, shared_data) for name in bench.DATASETS}
+
+
+def test_every_dataset_has_its_own_history_and_parts_apart(splits) -> None:
+    for name, split in splits.items():
+        assert split.train and split.eval and not split.skipped, name
+        assert split.val or name == "av2", name
+        for w in split.train + split.val + split.eval:
+            assert w.scene.current_index == bench.HISTORY[name] - 1, name
+            assert w.scene.num_steps == bench.HISTORY[name] + bench.FUTURE and w.targets.size, name
+        train = {w.recording for w in split.train}
+        for part in (split.val, split.eval):
+            for w in part:  # a shared recording is split by time: no step of a later part was trained on
+                if w.recording in train:
+                    assert w.start >= max(t.stop for t in split.train if t.recording == w.recording), name
+        for w in split.eval:
+            assert all(w.start >= v.stop or w.recording != v.recording for v in split.val), name
+    waymo = splits["waymo"]
+    assert {w.recording for w in waymo.train} == {w.recording for w in waymo.val} == {bench.real.WAYMO_TRAIN}
+    assert {w.recording for w in waymo.eval} == {bench.real.WAYMO_EVAL}
+    assert {w.recording for w in splits["ngsim"].eval} == {bench.real.NGSIM_EVAL}
+
+
+def test_a_short_history_is_padded_to_the_model_s(splits) -> None:
+    config = bench.real.config_samples(bench.CONFIG)
+    assert config.history_steps == 20
+    w = splits["waymo"].eval[0]
+    sample = build_sample(w.scene, int(w.targets[0]), config)
+    assert not sample.agent_mask[:, : 20 - bench.HISTORY["waymo"]].any()  # 9 steps of padding
+    assert sample.agent_mask[0, -bench.HISTORY["waymo"] :].all()  # the target's 1.1 s, as observed
+
+
+def test_the_shipping_rule_reads_validation_only() -> None:
+    runs = [
+        {"variant": "scratch", "seed": 0, "val_best": 1.0, "test": 0.1},
+        {"variant": "finetune", "seed": 2, "val_best": 1.0, "test": 9.0},
+        {"variant": "finetune", "seed": 1, "val_best": 1.0, "test": 9.0},
+        {"variant": "finetune", "seed": 0, "val_best": math.nan},
+        {"variant": "finetune", "seed": 3, "val_best": 1.2},
+    ]
+    assert bench.choose_run(runs) == runs[2]
+    with pytest.raises(ValueError, match="no run has a finite validation figure"):
+        bench.choose_run([{"variant": "scratch", "seed": 0, "val_best": None}])
+
+
+@pytest.mark.slow
+def test_quick_run_scores_and_ships(shared_data, tmp_path) -> None:
+    target = tmp_path / "real.pt"
+    results = bench.main(
+        ["--quick", "--ship", "--ship-to", str(target), "--out", str(tmp_path), "--data", str(shared_data)]
+    )
+    stored = json.loads((tmp_path / "results.json").read_text())
+    assert set(stored["scores"]) == {*bench.DATASETS, "pooled"} == set(results["verdict"])
+    for rows in stored["scores"].values():
+        assert set(rows) >= {bench.ROWS["zeroshot"], bench.ROWS["scratch"], bench.ROWS["finetune"]}
+        counts = {
+            int(r["all"]["count"]["mean"] if isinstance(r["all"]["count"], dict) else r["all"]["count"])
+            for r in rows.values()
+        }
+        assert len(counts) == 1  # every row on the same samples
+    pooled = sum(int(d["samples"]["eval"]) for d in stored["datasets"].values())
+    assert int(stored["scores"]["pooled"]["constant velocity"]["all"]["count"]) == pooled
+    ship = json.loads((tmp_path / "ship.json").read_text())
+    assert ship["run"] == bench.choose_run(stored["runs"]) and target.is_file()
+    assert load_checkpoint(target).config.decoder.score_temperature != 1.0  # calibrated before export
