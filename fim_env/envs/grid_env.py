@@ -15,7 +15,7 @@ reset holds it. Episodes are truncated after ``horizon`` moves and terminate on 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from os import PathLike
 from typing import Any
 
@@ -28,6 +28,7 @@ from fim_env.envs.episode import Episode, RewardSource
 from fim_env.envs.sources import SceneDataset, SceneLike
 from fim_env.envs.tabular import TabularMDP
 from fim_env.grid import GridSpec
+from fim_env.grid_json import grid_from_json
 from fim_env.rewards import FEATURE_NAMES, FeatureReward, resolve_target
 from fim_env.scenes.scene import Scene
 from fim_irl.moves import MOVES_8, step_cells
@@ -49,7 +50,8 @@ class FiMGridEnv(SceneGridEnv, gym.Env):
             ``self.np_random`` (so it is deterministic per seed); ``options={"scene_index": k}`` picks one.
         target: The target agent, for every scene: an agent index, a track id (``str``) or ``None`` (each
             scene's focal agent). ``options={"target": ...}`` overrides it for one reset.
-        grid: The grid (default 32 x 32 cells of 2 m, the agent a quarter of the way along +x).
+        grid: The grid (default 32 x 32 cells of 2 m, the agent a quarter of the way along +x), or its JSON form
+            (:func:`fim_env.grid_json.grid_to_json`), as an env spec stored with a Minari dataset holds it.
         horizon: Moves per episode ``T`` (truncation), default 30.
         reward: The reward map: a ``[H, W]`` array (the same for every scene), a callable
             ``(scene, target_index) -> [H, W]``, an object with ``reward_map(scene, target_index)`` (e.g. a
@@ -81,7 +83,7 @@ class FiMGridEnv(SceneGridEnv, gym.Env):
         *,
         dataset: Sequence[SceneLike] | str | PathLike | SceneDataset | None = None,
         target: int | str | None = None,
-        grid: GridSpec | None = None,
+        grid: GridSpec | Mapping[str, Any] | None = None,
         horizon: int = 30,
         reward: RewardSource | None = None,
         observation: str = "dict",
@@ -97,7 +99,7 @@ class FiMGridEnv(SceneGridEnv, gym.Env):
         render_mode: str | None = None,
         cell_pixels: int = 8,
     ) -> None:
-        grid = GridSpec() if grid is None else grid
+        grid = GridSpec() if grid is None else grid_from_json(grid)
         self._setup_grid(grid, horizon, moves)
         self._setup_observations(observation, window_size, flatten_window, render_mode, cell_pixels)
         self._setup_rewards(reward, obs_features, grid, demo_future_steps)

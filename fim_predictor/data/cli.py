@@ -1,4 +1,4 @@
-"""``python -m fim_predictor.data``: build datasets into shards and inspect them."""
+"""``python -m fim_predictor.data``: build datasets into shards, inspect them, write demonstrations as Minari data."""
 
 from __future__ import annotations
 
@@ -7,12 +7,13 @@ import json
 import math
 import sys
 from dataclasses import asdict, replace
+from functools import partial
 from pathlib import Path
 
 from fim_env.grid import GridSpec
 from fim_predictor.data.builder import build_dataset
 from fim_predictor.data.presets import PRESETS, preset
-from fim_predictor.data.sources import SOURCES, SourceOptions
+from fim_predictor.data.sources import SOURCES, SourceOptions, plan_units, unit_scenes
 
 # The new real-data sources take the preset of the same rate and nearest horizons (Waymo: 10 Hz, 1.1 s + 8 s;
 # INTERACTION and CommonRoad/NGSIM: 10 Hz, 1 s + 3 s or more); --preset and the step options override it.
@@ -76,6 +77,34 @@ def make_parser() -> argparse.ArgumentParser:
 
     info = sub.add_parser("info", help="summarise a built dataset")
     info.add_argument("root")
+
+    mnr = sub.add_parser(
+        "minari",
+        help="write every target's demonstration as FiM-Grid-v0 episodes: Minari datasets NAME/{train,val,test}-v0",
+        description="Write the demonstration path of every target of every scene as an episode of FiM-Grid-v0, "
+        "in Minari datasets NAME/train-v0, NAME/val-v0 and NAME/test-v0 (split by file / generated episode); "
+        "minari.load_dataset(id).recover_environment() rebuilds the env of the episodes (docs/guides/minari.md).",
+    )
+    mnr.add_argument("--source", choices=(*SOURCES, "files"), required=True, help="'files': any scene file format")
+    mnr.add_argument("--input", nargs="*", default=[], help="files or folders (all sources but highway)")
+    mnr.add_argument("--out", required=True, metavar="NAME", help="Minari namespace of the datasets")
+    mnr.add_argument("--root", help="Minari datasets folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)")
+    mnr.add_argument("--split", default="0.8,0.1,0.1", help="train,val,test fractions of the files/episodes")
+    mnr.add_argument("--seed", type=int, default=0, help="seed of the split draw (and of highway generation)")
+    mnr.add_argument("--targets", choices=("focal", "all"), default="all")
+    mnr.add_argument("--env-ids", nargs="*", default=list(SourceOptions.env_ids), help="highway-env ids (highway)")
+    mnr.add_argument("--episodes", type=int, default=10, help="episodes per env id (highway)")
+    mnr.add_argument("--episode-seconds", type=float, default=30.0, help="seconds per episode (highway)")
+    mnr.add_argument("--preset", choices=sorted(PRESETS), help="grid, horizon and demo steps of a training preset")
+    mnr.add_argument("--grid", nargs=3, type=float, metavar=("H", "W", "RES"), help="grid cells and metres/cell")
+    mnr.add_argument("--horizon", type=_positive_int, help="moves per episode (env default 30)")
+    mnr.add_argument("--demo-future-steps", type=_positive_int, help="future steps the demo uses (default: all)")
+    mnr.add_argument("--observation", choices=("dict", "window", "cell"), default="dict")
+    mnr.add_argument("--window-size", type=_positive_int, default=11, help="odd side of the egocentric window")
+    mnr.add_argument("--block-offroad", action="store_true", help="off-road cells cannot be entered")
+    mnr.add_argument("--terminate-at-goal", action="store_true", help="episodes end at the demonstration's end")
+    mnr.add_argument("--overwrite", action="store_true", help="replace the namespace's datasets if they exist")
+    mnr.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
 
@@ -84,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
     if args.command == "info":
         return _info(Path(args.root))
+    if args.command == "minari":
+        return _minari(args)
     config = preset(args.preset or _DEFAULT_PRESET[args.source])
     overrides = {
         key: getattr(args, key)
@@ -146,3 +177,83 @@ def _info(root: Path) -> int:
     keys = ("complete", "units", "shards_done", "shards_planned", "samples", "skipped")
     print(json.dumps({k: index.get(k) for k in keys} | {"source": source}, indent=1))
     return 0
+
+
+def _minari(args: argparse.Namespace) -> int:
+    """``minari``: every target's demonstration as FiM-Grid-v0 episodes (:func:`fim_env.offline.export_minari`)."""
+    from fim_env.offline import SceneUnit, export_minari, file_units, parse_fractions
+
+    try:
+        fractions = parse_fractions(args.split)
+        missing = [p for p in args.input if not Path(p).exists()]
+        if missing:
+            raise ValueError(f"--input {missing[0]} does not exist (expected scene files or folders)")
+        if args.source != "highway" and not args.input:
+            raise ValueError(f"--source {args.source} needs --input files or folders")
+        env_kwargs: dict = {"observation": args.observation, "window_size": args.window_size}
+        if args.preset is not None:
+            config = preset(args.preset)
+            env_kwargs |= {"grid": config.grid, "horizon": config.plan_horizon}
+            env_kwargs["demo_future_steps"] = config.demo_future_steps
+        if args.grid is not None:
+            env_kwargs["grid"] = _grid(args.grid)
+        for key in ("horizon", "demo_future_steps"):
+            if getattr(args, key) is not None:
+                env_kwargs[key] = getattr(args, key)
+        if args.block_offroad:
+            env_kwargs["block_offroad"] = True
+        if args.terminate_at_goal:
+            env_kwargs["terminate_at_goal"] = True
+        if args.source == "files":
+            units = file_units(args.input, targets=args.targets)
+            source = f"files {args.input}"
+        else:
+            options = SourceOptions(
+                source=args.source,
+                inputs=tuple(args.input),
+                targets=args.targets,
+                env_ids=tuple(args.env_ids),
+                episodes=args.episodes,
+                seed=args.seed,
+                episode_seconds=args.episode_seconds,
+            )
+            units = [SceneUnit(_unit_name(unit), partial(_unit_pairs, options, unit)) for unit in plan_units(options)]
+            source = json.dumps(options.as_dict())
+            if not units:
+                raise ValueError(f"no {args.source} files found in {args.input}")
+        summary = export_minari(
+            units,
+            name=args.out,
+            root=args.root,
+            fractions=fractions,
+            seed=args.seed,
+            env_kwargs=env_kwargs,
+            overwrite=args.overwrite,
+            source=source,
+            progress=not args.no_progress,
+        )
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except (OSError, RuntimeError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    print(json.dumps(asdict(summary), indent=1))
+    if not summary.datasets:
+        print(
+            f"error: no episodes written (skipped units: {summary.skipped_units or 'none'}, targets: "
+            f"{summary.skipped_targets or 'none'})",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
+def _unit_name(unit: dict) -> str:
+    """A unit of :func:`plan_units` in words: its path, or ``"<env id> episode <e> seed <s>"``."""
+    return unit["path"] if "path" in unit else f"{unit['env_id']} episode {unit['episode']} seed {unit['seed']}"
+
+
+def _unit_pairs(options: SourceOptions, unit: dict) -> list:
+    """The ``(scene, target indices)`` pairs of one unit (:func:`unit_scenes`), read at once."""
+    return list(unit_scenes(options, unit))
