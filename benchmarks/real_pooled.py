@@ -26,7 +26,8 @@ Rows, on the same evaluation samples and batches: **zero-shot** (the shipped hig
 validation every epoch, early stopping; ``best.pt`` scored), seeds 0, 1, 2; constant velocity and lane-CV with 1
 and 6 modes. ``--ship`` then picks, by the pooled validation figure alone (the lowest best ``brier-minFDE_6`` of
 the runs; ties: fine-tuned, then the lower seed), one run, fits its temperature on the pooled validation split,
-exports it to ``fim_predictor/assets/fim_real.pt`` (``--checkpoint real``) and writes ``<out>/ship.json``.
+exports it to ``fim_predictor/assets/fim_real.pt`` (``--checkpoint real``), writes ``<out>/ship.json`` and scores the
+exported file as one more row.
 
 Usage::
 
@@ -88,7 +89,11 @@ INTERACTION_PARTS = (0.60, 0.75)
 """INTERACTION: the shares of the recording (from its first frame, whole seconds) where validation and evaluation
 begin."""
 VARIANTS = ("scratch", "finetune")
-ROWS = {"zeroshot": "FiM, zero-shot (highway-env file)", **nus.ROW_NAMES}
+ROWS = {
+    "zeroshot": "FiM, zero-shot (highway-env file)",
+    **nus.ROW_NAMES,
+    "shipped": "FiM, the shipped real file (calibrated)",
+}
 
 
 @dataclass
@@ -381,6 +386,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         predictors[f"{r['variant']}/{r['seed']}"] = model_predictor(
             load_model(Path(r["out"]) / "best.pt", device="cpu")
         )
+    shipped = Path(args.ship_to or SHIPPED["real"])
+    if args.ship:  # the file as shipped (calibrated) gets a row of its own; its run is among the rows above
+        results_ship = ship(choose_run(runs), val_dir, out, args)
+        predictors["shipped/0"] = model_predictor(load_model(shipped, device="cpu"))
     predictors |= nus.baseline_predictors(6)
 
     tick = time.perf_counter()
@@ -406,8 +415,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "verdict": {name: verdict(rows) for name, rows in scored.items()},
         "eval_seconds": eval_seconds,
     }
-    if args.ship and runs:
-        results["ship"] = ship(choose_run(runs), val_dir, out, args)
+    if args.ship:
+        results["ship"] = results_ship
     results["wall_seconds"] = time.perf_counter() - start
     results["load_average_end"] = load_average()
     write_report(out, results, render_markdown(results))
@@ -416,7 +425,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 def _rows(scored: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
     rows: dict[str, Any] = {}
-    groups = [("zeroshot", [0])] + [(v, args.seeds) for v in args.variants]
+    groups = [("zeroshot", [0])] + [(v, args.seeds) for v in args.variants] + [("shipped", [0])]
     for variant, seeds in groups:
         per_seed = [scored[f"{variant}/{s}"] for s in seeds if f"{variant}/{s}" in scored]
         if per_seed:
