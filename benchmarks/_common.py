@@ -1,11 +1,9 @@
 """What the benchmark scripts share: the repository's paths, the machine a figure was measured on, RESULTS.md.
 
-Import it as ``benchmarks._common``. A script run as a file (``python benchmarks/<name>.py``, from the repository
-root or from anywhere else) has only ``benchmarks/`` on ``sys.path``, so each script opens with the one root-path
-edit of the folder: unless the ``benchmarks`` package is imported already, it appends the repository root to
-``sys.path``. Appended, not prepended, so that an explicit ``PYTHONPATH`` still wins (``train_speed.py`` runs a
-worker on an earlier commit's packages that way); the root also makes this checkout's ``fim_*`` packages
-importable without an install. Imported as a module (``benchmarks.<name>``) a script needs nothing.
+Import it as ``benchmarks._common``. ``benchmarks`` is a package of the install (``scripts/install.sh`` installs the
+checkout in editable mode), so every script runs as a module, ``python -m benchmarks.<name>``, or as a file,
+``python benchmarks/<name>.py``, from anywhere, and none edits ``sys.path``. An explicit ``PYTHONPATH`` still wins
+over the install (``train_speed.py`` runs a worker on an earlier commit's packages that way).
 
 This module imports no ``fim_*`` package at import time (the predictor helpers import theirs when called), so a
 script that runs another checkout's packages can use it too.

@@ -52,10 +52,7 @@ import numpy as np
 import torch
 import yaml
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import (  # noqa: E402
+from benchmarks._common import (
     ROOT,
     Predictor,
     baseline_predictors,
@@ -63,13 +60,13 @@ from benchmarks._common import (  # noqa: E402
     machine_line,
     model_predictor,
 )
-from fim_env.sample import SampleConfig  # noqa: E402
-from fim_predictor.data.builder import build_dataset  # noqa: E402
-from fim_predictor.data.dataset import Batch, ShardDataset  # noqa: E402
-from fim_predictor.data.labels import maneuver_labels  # noqa: E402
-from fim_predictor.data.presets import preset  # noqa: E402
-from fim_predictor.data.sources import SourceOptions  # noqa: E402
-from fim_predictor.metrics import ArgoverseAccumulator, CalibrationAccumulator  # noqa: E402
+from fim_env.sample import SampleConfig
+from fim_predictor.data.builder import build_dataset
+from fim_predictor.data.dataset import Batch, ShardDataset
+from fim_predictor.data.labels import maneuver_labels
+from fim_predictor.data.presets import preset
+from fim_predictor.data.sources import SourceOptions
+from fim_predictor.metrics import ArgoverseAccumulator, CalibrationAccumulator
 
 SPLITS = ("train", "val", "test")
 RECIPES = {"3s": ROOT / "configs" / "bench_highway_3s.yaml", "6s": ROOT / "configs" / "bench_highway_6s.yaml"}

@@ -38,7 +38,6 @@ import json
 import math
 import os
 import statistics
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -47,10 +46,7 @@ from typing import Any
 
 import torch
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import (  # noqa: E402
+from benchmarks._common import (
     ROOT,
     Predictor,
     command_line,
@@ -59,20 +55,20 @@ from benchmarks._common import (  # noqa: E402
     shared_data_root,
     write_report,
 )
-from benchmarks._common import baseline_predictors as shared_baselines  # noqa: E402
-from benchmarks._common import machine_info as shared_machine_info  # noqa: E402
-from fim_predictor.checkpoint import load_model  # noqa: E402
-from fim_predictor.data.builder import build_dataset  # noqa: E402
-from fim_predictor.data.dataset import Batch, ShardDataset  # noqa: E402
-from fim_predictor.data.sources import SourceOptions  # noqa: E402
-from fim_predictor.inference import iterate_batches  # noqa: E402
-from fim_predictor.metrics import (  # noqa: E402
+from benchmarks._common import baseline_predictors as shared_baselines
+from benchmarks._common import machine_info as shared_machine_info
+from fim_predictor.checkpoint import load_model
+from fim_predictor.data.builder import build_dataset
+from fim_predictor.data.dataset import Batch, ShardDataset
+from fim_predictor.data.sources import SourceOptions
+from fim_predictor.inference import iterate_batches
+from fim_predictor.metrics import (
     ArgoverseAccumulator,
     CalibrationAccumulator,
     NuScenesAccumulator,
 )
-from fim_predictor.training.config import dump, load_config, model_config  # noqa: E402
-from fim_predictor.training.data import sample_config_for  # noqa: E402
+from fim_predictor.training.config import dump, load_config, model_config
+from fim_predictor.training.data import sample_config_for
 
 __all__ = [
     "DEFAULT_EVAL",

@@ -77,20 +77,17 @@ from typing import Any
 import numpy as np
 import torch
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks import accuracy_nuscenes as nus  # noqa: E402
-from benchmarks._common import ROOT, command_line, load_average, shared_data_root, write_report  # noqa: E402
-from fim_env.errors import FiMDataError  # noqa: E402
-from fim_env.sample import SampleConfig, build_sample  # noqa: E402
-from fim_env.scenes import AgentType, Scene  # noqa: E402
-from fim_predictor.data.builder import FORMAT_VERSION, sample_config_to_dict, sample_problem, stack_samples  # noqa: E402
-from fim_predictor.data.dataset import ShardDataset  # noqa: E402
-from fim_predictor.data.sources import SourceOptions, unit_scenes  # noqa: E402
-from fim_predictor.submissions._io import atomic_write  # noqa: E402
-from fim_predictor.training.config import load_config, model_config  # noqa: E402
-from fim_predictor.training.data import sample_config_for  # noqa: E402
+from benchmarks import accuracy_nuscenes as nus
+from benchmarks._common import ROOT, command_line, load_average, shared_data_root, write_report
+from fim_env.errors import FiMDataError
+from fim_env.sample import SampleConfig, build_sample
+from fim_env.scenes import AgentType, Scene
+from fim_predictor.data.builder import FORMAT_VERSION, sample_config_to_dict, sample_problem, stack_samples
+from fim_predictor.data.dataset import ShardDataset
+from fim_predictor.data.sources import SourceOptions, unit_scenes
+from fim_predictor.submissions._io import atomic_write
+from fim_predictor.training.config import load_config, model_config
+from fim_predictor.training.data import sample_config_for
 
 __all__ = [
     "DATASETS",

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -32,10 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import (  # noqa: E402
+from benchmarks._common import (
     ROOT,
     Predictor,
     baseline_predictors,
@@ -44,12 +40,12 @@ from benchmarks._common import (  # noqa: E402
     model_predictor,
     shared_data_root,
 )
-from fim_env.scenes import AgentType, load_av2  # noqa: E402
-from fim_predictor.checkpoint import load_checkpoint  # noqa: E402
-from fim_predictor.data.dataset import collate_samples  # noqa: E402
-from fim_predictor.inference import load_predictor, scene_sample  # noqa: E402
-from fim_predictor.metrics import ArgoverseAccumulator  # noqa: E402
-from fim_predictor.training.data import sample_config_for  # noqa: E402
+from fim_env.scenes import AgentType, load_av2
+from fim_predictor.checkpoint import load_checkpoint
+from fim_predictor.data.dataset import collate_samples
+from fim_predictor.inference import load_predictor, scene_sample
+from fim_predictor.metrics import ArgoverseAccumulator
+from fim_predictor.training.data import sample_config_for
 
 __all__ = ["find_scenario", "main", "targets"]
 

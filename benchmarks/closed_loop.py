@@ -39,10 +39,7 @@ from typing import Any
 import numpy as np
 import torch
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import HIGHWAY_ENVS, machine_line, utc_stamp  # noqa: E402
+from benchmarks._common import HIGHWAY_ENVS, machine_line, utc_stamp
 
 TRAFFIC_GROUPS = (
     "fim (chosen)",

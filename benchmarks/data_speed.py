@@ -29,14 +29,11 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import BENCHMARKS, ROOT, command_line, describe_machine, load_average, machine_info  # noqa: E402
-from fim_predictor.data.builder import build_dataset  # noqa: E402
-from fim_predictor.data.dataset import ShardDataset, collate_samples  # noqa: E402
-from fim_predictor.data.presets import preset  # noqa: E402
-from fim_predictor.data.sources import SourceOptions  # noqa: E402
+from benchmarks._common import BENCHMARKS, ROOT, command_line, describe_machine, load_average, machine_info
+from fim_predictor.data.builder import build_dataset
+from fim_predictor.data.dataset import ShardDataset, collate_samples
+from fim_predictor.data.presets import preset
+from fim_predictor.data.sources import SourceOptions
 
 
 def scene_generation(scenes: int, workers: int, seed: int = 0) -> dict[str, Any]:

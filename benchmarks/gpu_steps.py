@@ -45,8 +45,6 @@ from typing import Any
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(ROOT))
 RECIPE = ROOT / "configs" / "highway_broad.yaml"
 
 

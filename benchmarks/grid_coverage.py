@@ -18,18 +18,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import HIGHWAY_ENVS, utc_stamp  # noqa: E402
-from fim_env.geometry import to_local  # noqa: E402
-from fim_env.grid import GridSpec, demo_path, rasterize_path  # noqa: E402
-from fim_env.scenes import HighwayConfig, generate_scenes  # noqa: E402
-from fim_predictor.data.presets import PRESETS  # noqa: E402
+from benchmarks._common import HIGHWAY_ENVS, utc_stamp
+from fim_env.geometry import to_local
+from fim_env.grid import GridSpec, demo_path, rasterize_path
+from fim_env.scenes import HighwayConfig, generate_scenes
+from fim_predictor.data.presets import PRESETS
 
 # (name, grid, plan horizon): the presets, and a longer grid for a 6 s horizon at highway speeds
 GRIDS: dict[str, tuple[GridSpec, int]] = {

@@ -10,18 +10,13 @@ constant-velocity FDE and miss rate (FDE > 2 m) of the focal agent over the futu
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import HIGHWAY_ENVS, machine_line  # noqa: E402
-from fim_env.geometry import wrap_angle  # noqa: E402
-from fim_env.scenes.highway import HighwayConfig, focal_lane_changed, generate_many  # noqa: E402
+from benchmarks._common import HIGHWAY_ENVS, machine_line
+from fim_env.geometry import wrap_angle
+from fim_env.scenes.highway import HighwayConfig, focal_lane_changed, generate_many
 
 
 def focal_turned(scene, threshold_deg: float = 20.0) -> bool:

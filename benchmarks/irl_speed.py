@@ -20,21 +20,17 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 if "--threads" in sys.argv:  # must be set before numpy / torch start their thread pools
     _n = sys.argv[sys.argv.index("--threads") + 1]
     for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[_var] = _n
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import ROOT, append_results, machine_line, utc_stamp  # noqa: E402
-from fim_irl import (  # noqa: E402
+from benchmarks._common import ROOT, append_results, machine_line, utc_stamp
+from fim_irl import (
     MOVES_8,
     maxent_irl_loss,
     sample_rollouts,

@@ -14,16 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from fim_predictor.training.logs import read_csv  # noqa: E402
+from fim_predictor.training.logs import read_csv
 
 __all__ = ["Curve", "read_curve", "markdown", "plot"]
 

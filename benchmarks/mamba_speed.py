@@ -22,22 +22,16 @@ from __future__ import annotations
 import argparse
 import copy
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from mambapy.mamba import Mamba as PyMamba
+from mambapy.mamba import MambaConfig as PyMambaConfig
+from mambapy.pscan import pscan
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from mambapy.mamba import Mamba as PyMamba  # noqa: E402
-from mambapy.mamba import MambaConfig as PyMambaConfig  # noqa: E402
-from mambapy.pscan import pscan  # noqa: E402
-
-from benchmarks._common import append_results, machine_line, utc_stamp  # noqa: E402
-from fim_predictor.model import Mamba, MambaConfig, load_mambapy_state_dict, selective_scan  # noqa: E402
+from benchmarks._common import append_results, machine_line, utc_stamp
+from fim_predictor.model import Mamba, MambaConfig, load_mambapy_state_dict, selective_scan
 
 D_MODEL, N_LAYERS, D_STATE, EXPAND = 128, 4, 16, 2
 BATCH, SEQ = 64 * 6, 62

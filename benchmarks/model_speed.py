@@ -46,16 +46,13 @@ from typing import Any
 import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import HIGHWAY_ENVS, command_line, describe_machine, load_average, machine_info  # noqa: E402
-from fim_env.sample import SampleConfig, build_sample  # noqa: E402
-from fim_env.scenes.scene import Scene  # noqa: E402
-from fim_predictor.data.dataset import Batch, collate_samples  # noqa: E402
-from fim_predictor.data.presets import preset  # noqa: E402
-from fim_predictor.model.config import FiMConfig, GridConfig, preset_config  # noqa: E402
-from fim_predictor.model.fim import FiMModel  # noqa: E402
+from benchmarks._common import HIGHWAY_ENVS, command_line, describe_machine, load_average, machine_info
+from fim_env.sample import SampleConfig, build_sample
+from fim_env.scenes.scene import Scene
+from fim_predictor.data.dataset import Batch, collate_samples
+from fim_predictor.data.presets import preset
+from fim_predictor.model.config import FiMConfig, GridConfig, preset_config
+from fim_predictor.model.fim import FiMModel
 
 #: Stages in forward order (scopes ``fim/<name>``); ``mamba`` is nested in ``mode_decoder``.
 STAGES = (

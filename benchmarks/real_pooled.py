@@ -44,7 +44,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -54,22 +53,19 @@ from typing import Any
 import torch
 from torch.utils.data import ConcatDataset
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks import accuracy_nuscenes as nus  # noqa: E402
-from benchmarks import accuracy_real as real  # noqa: E402
-from benchmarks._common import (  # noqa: E402
+from benchmarks import accuracy_nuscenes as nus
+from benchmarks import accuracy_real as real
+from benchmarks._common import (
     ROOT,
     command_line,
     load_average,
     model_predictor,
     shared_data_root,
-    write_report,  # noqa: E402
+    write_report,
 )
-from fim_env.sample import SampleConfig  # noqa: E402
-from fim_predictor.checkpoint import SHIPPED, load_model  # noqa: E402
-from fim_predictor.data.dataset import ShardDataset  # noqa: E402
+from fim_env.sample import SampleConfig
+from fim_predictor.checkpoint import SHIPPED, load_model
+from fim_predictor.data.dataset import ShardDataset
 
 __all__ = ["DATASETS", "HISTORY", "PooledSplit", "choose_run", "main", "plan_dataset"]
 

@@ -18,19 +18,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import torch
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import machine_line  # noqa: E402
-from fim_predictor.checkpoint import load_model  # noqa: E402
-from fim_predictor.data.dataset import collate_samples  # noqa: E402
-from fim_predictor.evaluate import open_split  # noqa: E402
-from fim_predictor.losses.regression import endpoint_errors  # noqa: E402
+from benchmarks._common import machine_line
+from fim_predictor.checkpoint import load_model
+from fim_predictor.data.dataset import collate_samples
+from fim_predictor.evaluate import open_split
+from fim_predictor.losses.regression import endpoint_errors
 
 
 def average_errors(trajectories: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -37,10 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import append_results, machine_line, utc_stamp  # noqa: E402
+from benchmarks._common import append_results, machine_line, utc_stamp
 
 SECTION = "## SB3 agents on FiM-Grid-v0 (benchmarks/sb3_learned_reward.py)"
 WINDOW = 7

@@ -39,11 +39,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import RESULTS, ROOT, git_state, machine_line, model_predictor, utc_stamp  # noqa: E402
-from benchmarks.accuracy_highway import (  # noqa: E402
+from benchmarks._common import RESULTS, ROOT, git_state, machine_line, model_predictor, utc_stamp
+from benchmarks.accuracy_highway import (
     BASELINES,
     SPLITS,
     TABLES,

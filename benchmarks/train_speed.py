@@ -33,10 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))  # appended: a worker's PYTHONPATH comes first
-
-from benchmarks._common import HIGHWAY_ENVS, ROOT, machine_info  # noqa: E402
+from benchmarks._common import HIGHWAY_ENVS, ROOT, machine_info
 
 BEFORE_COMMIT = "eb55ba3"  # main on 2026-12-16, before issue 13
 
