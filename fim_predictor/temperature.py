@@ -12,7 +12,7 @@ batches of 16), and ``T`` is the value of :data:`TEMPERATURES` that minimises
 The brier objective is not a proper scoring rule for the winner's distribution: its optimum is sharper than the
 calibrated probabilities, so it lowers brier_K and raises the calibration error (ECE_K); both are reported. On
 trained highway-env models the fitted ``T`` was below 1 (the probabilities were too flat for this metric;
-``benchmarks/RESULTS.md``, "Fifth pass").
+``benchmarks/history/RESULTS-2026-12-24.md``, "Fifth pass").
 
 The fitted value is written into the checkpoint's model config (the file rewritten atomically, in place unless
 ``--out`` is given); fitting only reads the logits, so fitting again gives the same ``T``.

@@ -211,7 +211,7 @@ class DecoderConfig:
         refine_pose_bias: The refinement's cross-attention is biased by the pose of each query token's trajectory
             point relative to each context token (:class:`~fim_predictor.model.refinement.TrajectoryQueries`), so
             each mode attends to the lanes and agents near where it goes (off; it did not make the refinement
-            refine on the quickstart, ``benchmarks/RESULTS.md`` "Sixth pass").
+            refine on the quickstart, ``benchmarks/history/RESULTS-2026-12-24.md`` "Sixth pass").
         member_weights: The refinement starts each mode from a learned weighting of its cluster's proposals
             (:class:`~fim_predictor.model.member_weights.MemberWeights`; equal weights = the K-means mean) instead
             of the plain mean, and adds its offsets to that.
@@ -336,7 +336,7 @@ class LossConfig:
             1.0). With 0 only the ``L`` proposals (``proposal_weight``) and the refined trajectories are
             regressed: the means stay plain averages of their clusters, and moving them onto the truth is the
             refinement's job alone. Measured on the quickstart, it did not make the refinement refine either
-            (``benchmarks/RESULTS.md``, "Sixth pass"; ``decoder.member_weights`` does).
+            (``benchmarks/history/RESULTS-2026-12-24.md``, "Sixth pass"; ``decoder.member_weights`` does).
         cls_weight: ``c`` (1.0, LaneGCN).
         winner: Winner-takes-all rule: ``"fde"`` (smallest endpoint error at the last valid step, LaneGCN; agrees
             with the minFDE-based metrics) or ``"ade"`` (smallest mean error over valid steps, QCNet).

@@ -5,8 +5,8 @@ lane-following paths (:func:`~fim_predictor.model.anchors.lane_anchors`: the tar
 branch of its current lane, slot 0 the straightest). Why: on held-out highway-env samples the mode whose endpoint
 is nearest the straightest lane path was the winner (smallest endpoint error) for 54% of the quickstart's
 validation samples and 58% of the accuracy benchmark's test samples, while the trained score head picked the
-winner for 25% and 52% (``benchmarks/RESULTS.md``, "Fifth pass"). The mode features carry that relation only
-implicitly (through the refinement's queries), so the head is given it in metres.
+winner for 25% and 52% (``benchmarks/history/RESULTS-2026-12-24.md``, "Fifth pass"). The mode features carry that
+relation only implicitly (through the refinement's queries), so the head is given it in metres.
 
 Features of mode ``k`` (``G = LANE_SCORE_FEATURES``), all ``log1p`` of metres so that a 1 m and a 30 m gap are
 both in range:
