@@ -184,7 +184,11 @@ def make_parser() -> argparse.ArgumentParser:
         description="Fit the temperature of a checkpoint's mode probabilities on held-out samples.",
         epilog="example: fim calibrate --checkpoint runs/highway/best.pt --data runs/highway/data --split val",
     )
-    p.add_argument("--checkpoint", required=True, help="the checkpoint to calibrate (rewritten unless --out)")
+    p.add_argument(
+        "--checkpoint",
+        required=True,
+        help="the checkpoint to calibrate (rewritten unless --out), or a shipped name (highway, real; with --out)",
+    )
     p.add_argument("--data", required=True, help="dataset folder built by `fim data build` (holds index.json)")
     p.add_argument("--split", help="sub-folder of --data to fit on (e.g. val); default: --data itself")
     p.add_argument("--out", help="write the calibrated checkpoint here instead of in place")
@@ -198,15 +202,19 @@ def make_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Fit, write, print the fit; returns the exit status."""
+    from fim_predictor.checkpoint import SHIPPED
     from fim_predictor.evaluate import open_split
-    from fim_predictor.inference import set_threads
+    from fim_predictor.inference import resolve_checkpoint, set_threads
     from fim_predictor.submissions._io import atomic_write_json
 
     args = make_parser().parse_args(argv)
     try:
         set_threads(args.threads)
+        path = resolve_checkpoint(args.checkpoint)
+        if args.out is None and any(path.resolve() == p.resolve() for p in SHIPPED.values() if p.is_file()):
+            raise ValueError(f"--checkpoint {args.checkpoint} is a shipped file ({path}): pass --out for the result")
         fit = calibrate_checkpoint(
-            args.checkpoint,
+            path,
             open_split(args.data, args.split),
             out=args.out,
             objective=args.objective,
@@ -218,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, FiMDataError, ValueError, OSError) as error:
         print(f"fim calibrate: error: {error}", file=sys.stderr)
         return 1
-    print(json.dumps({**dataclasses.asdict(fit), "checkpoint": str(args.out or args.checkpoint)}))
+    print(json.dumps({**dataclasses.asdict(fit), "checkpoint": str(args.out or path)}))
     return 0
 
 

@@ -152,3 +152,16 @@ def test_fim_calibrate_threads(built, tmp_path, capsys) -> None:
         assert "--threads must be >= 1, got 0" in capsys.readouterr().err
     finally:
         torch.set_num_threads(before)
+
+
+def test_fim_calibrate_takes_shipped_names_but_never_rewrites_a_shipped_file(built, capsys) -> None:
+    from fim_predictor.checkpoint import SHIPPED
+
+    root, _ = built
+    before = SHIPPED["highway"].read_bytes()
+    data = ["--data", str(root / "data"), "--split", "val"]
+    for name in ("highway", "default", str(SHIPPED["highway"])):
+        assert fim_main(["calibrate", "--checkpoint", name, *data]) == 1
+        err = capsys.readouterr().err
+        assert "is a shipped file" in err and "pass --out" in err
+    assert SHIPPED["highway"].read_bytes() == before
