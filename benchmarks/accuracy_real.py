@@ -241,8 +241,8 @@ def _skip(split: Split, reason: str, error: BaseException | str) -> None:
         split.examples.append(str(error))
 
 
-def _read(split: Split, what: str, read: Callable[[], list[Window]]) -> list[Window]:
-    """The windows ``read()`` returns, or none (the failure counted in ``split``)."""
+def read_counted(split: Split, what: str, read: Callable[[], list[Window]]) -> list[Window]:
+    """The windows ``read()`` returns, or none (the failure counted in ``split``, a Split or PooledSplit)."""
     try:
         return read()
     except Exception as error:  # noqa: BLE001 - a benchmark counts what it cannot read, never aborts
@@ -250,7 +250,7 @@ def _read(split: Split, what: str, read: Callable[[], list[Window]]) -> list[Win
         return []
 
 
-def _native_windows(scene: Scene, recording: str, history: int, future: int, rate: float) -> list[Window]:
+def native_windows(scene: Scene, recording: str, history: int, future: int, rate: float) -> list[Window]:
     """:func:`cut_windows` at the Waymo / NGSIM stride, after checking the recording's rate is the config's.
 
     Raises:
@@ -285,7 +285,7 @@ def plan_nuscenes(root: Path, sample: SampleConfig, quick: bool) -> Split:
 
     for ids, side in ((train_ids, split.train), (eval_ids, split.eval)):
         for scene_id in ids:
-            side.extend(_read(split, scene_id, lambda s=scene_id: read(s)))
+            side.extend(read_counted(split, scene_id, lambda s=scene_id: read(s)))
     return split
 
 
@@ -312,18 +312,18 @@ def plan_waymo(root: Path, sample: SampleConfig, quick: bool) -> Split:
         out = []
         for path in files("waymo_scenarionet", "*.pkl"):
             scene = load_scenarionet(path)
-            out.extend(_native_windows(scene, str(scene.scenario_id), h, f, 10.0))
+            out.extend(native_windows(scene, str(scene.scenario_id), h, f, 10.0))
         return out
 
     def read_tfrecords() -> list[Window]:
         out = []
         for path in files("waymo_open_motion", "*.tfrecord*"):
             for scene in iter_womd(path):
-                out.extend(_native_windows(scene, str(scene.scenario_id), h, f, 10.0))
+                out.extend(native_windows(scene, str(scene.scenario_id), h, f, 10.0))
         return out
 
-    split.train = _read(split, "waymo_scenarionet", read_pickles)
-    split.eval = _read(split, "waymo_open_motion", read_tfrecords)
+    split.train = read_counted(split, "waymo_scenarionet", read_pickles)
+    split.eval = read_counted(split, "waymo_open_motion", read_tfrecords)
     return split
 
 
@@ -347,7 +347,7 @@ def plan_interaction(root: Path, sample: SampleConfig, quick: bool) -> Split:
                 out.append(Window(recording, start, start + scene.num_steps, scene, scene.target_indices))
             return out
 
-        windows = _read(split, str(path), read)
+        windows = read_counted(split, str(path), read)
         if not windows:
             continue
         first, last = min(w.start for w in windows), max(w.stop for w in windows)
@@ -386,9 +386,9 @@ def plan_ngsim(root: Path, sample: SampleConfig, quick: bool) -> Split:
 
         def read(n: str = name) -> list[Window]:
             scene = load_commonroad(folder / f"{n}.xml")
-            return _native_windows(scene, n, h, f, 10.0)
+            return native_windows(scene, n, h, f, 10.0)
 
-        side.extend(_read(split, name, read))
+        side.extend(read_counted(split, name, read))
     return split
 
 
@@ -724,6 +724,16 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
+def run_defaults(args: argparse.Namespace) -> None:
+    """Fill the seeds (0 1 2; ``--quick``: 0, 2 steps, small validation) and set torch's threads, in place."""
+    if args.quick:
+        args.seeds = args.seeds or [0]
+        args.max_steps = args.max_steps or 2
+        args.set = [*args.set, "train.val_batch_size=64", "model.qirl.num_rollouts_eval=16"]
+    args.seeds = args.seeds or [0, 1, 2]
+    torch.set_num_threads(args.threads)
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the benchmark; returns the results (also written to ``<out>/results.json`` and ``results.md``).
 
@@ -737,12 +747,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         return real_pooled.main([a for a in argv if a != "--pooled"])
     args = make_parser().parse_args(argv)
     names = _dataset_names(args.datasets)
-    if args.quick:
-        args.seeds = args.seeds or [0]
-        args.max_steps = args.max_steps or 2
-        args.set = [*args.set, "train.val_batch_size=64", "model.qirl.num_rollouts_eval=16"]
-    args.seeds = args.seeds or [0, 1, 2]
-    torch.set_num_threads(args.threads)
+    run_defaults(args)
     start = time.perf_counter()
     machine = nus.machine_info()
     root = Path(args.data) if args.data else shared_data_root()

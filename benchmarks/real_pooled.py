@@ -50,7 +50,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
 from torch.utils.data import ConcatDataset
 
 from benchmarks import accuracy_nuscenes as nus
@@ -107,18 +106,6 @@ class PooledSplit:
     dropped: int = 0
 
 
-def _read(split: PooledSplit, what: str, read: Callable[[], list[real.Window]]) -> list[real.Window]:
-    """The windows ``read()`` returns, or none (the failure counted in ``split``)."""
-    try:
-        return read()
-    except Exception as error:  # noqa: BLE001 - a benchmark counts what it cannot read, never aborts
-        reason = f"recording: {type(error).__name__}"
-        split.skipped[reason] = split.skipped.get(reason, 0) + 1
-        if len(split.examples) < 10:
-            split.examples.append(f"{what}: {error}")
-        return []
-
-
 def _by_time(split: PooledSplit, windows: list[real.Window], boundary: int) -> tuple[list, list]:
     before, after, dropped = real.split_by_time(windows, boundary)
     split.dropped += dropped
@@ -126,7 +113,7 @@ def _by_time(split: PooledSplit, windows: list[real.Window], boundary: int) -> t
 
 
 def _native(scene, recording: str, history: int) -> list[real.Window]:
-    return real._native_windows(scene, recording, history, FUTURE, 10.0)
+    return real.native_windows(scene, recording, history, FUTURE, 10.0)
 
 
 def plan_waymo(root: Path) -> PooledSplit:
@@ -152,8 +139,8 @@ def plan_waymo(root: Path) -> PooledSplit:
             for w in _native(scene, str(scene.scenario_id), h)
         ]
 
-    split.train, split.val = _by_time(split, _read(split, "waymo_scenarionet", pickles), WAYMO_VAL_FROM)
-    split.eval = _read(split, "waymo_open_motion", tfrecords)
+    split.train, split.val = _by_time(split, real.read_counted(split, "waymo_scenarionet", pickles), WAYMO_VAL_FROM)
+    split.eval = real.read_counted(split, "waymo_open_motion", tfrecords)
     return split
 
 
@@ -173,7 +160,7 @@ def plan_interaction(root: Path) -> PooledSplit:
                 out.append(real.Window(recording, start, start + scene.num_steps, scene, scene.target_indices))
             return out
 
-        windows = _read(split, str(path), read)
+        windows = real.read_counted(split, str(path), read)
         if not windows:
             continue
         first, last = min(w.start for w in windows), max(w.stop for w in windows)
@@ -203,13 +190,13 @@ def plan_ngsim(root: Path) -> PooledSplit:
         f"ones; {real.NGSIM_EVAL} evaluates; 1 s history, a window every 0.5 s",
     )
     folder = root / "commonroad_ngsim"
-    train = _read(
+    train = real.read_counted(
         split,
         real.NGSIM_TRAIN,
         lambda: _native(load_commonroad(folder / f"{real.NGSIM_TRAIN}.xml"), real.NGSIM_TRAIN, h),
     )
     split.train, split.val = _by_time(split, train, NGSIM_VAL_FROM)
-    split.eval = _read(
+    split.eval = real.read_counted(
         split, real.NGSIM_EVAL, lambda: _native(load_commonroad(folder / f"{real.NGSIM_EVAL}.xml"), real.NGSIM_EVAL, h)
     )
     return split
@@ -233,7 +220,7 @@ def plan_av2(root: Path) -> PooledSplit:
             out.extend(_native(scene, str(scene.scenario_id), h))
         return out
 
-    split.train, split.eval = _by_time(split, _read(split, "argoverse2", read), AV2_EVAL_FROM)
+    split.train, split.eval = _by_time(split, real.read_counted(split, "argoverse2", read), AV2_EVAL_FROM)
     return split
 
 
@@ -325,12 +312,7 @@ def _describe(split: PooledSplit, infos: dict[str, dict]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the benchmark; returns the results (also written to ``<out>/results.json`` and ``results.md``)."""
     args = make_parser().parse_args(argv)
-    if args.quick:
-        args.seeds = args.seeds or [0]
-        args.max_steps = args.max_steps or 2
-        args.set = [*args.set, "train.val_batch_size=64", "model.qirl.num_rollouts_eval=16"]
-    args.seeds = args.seeds or [0, 1, 2]
-    torch.set_num_threads(args.threads)
+    real.run_defaults(args)
     start = time.perf_counter()
     machine = nus.machine_info()
     root = Path(args.data) if args.data else shared_data_root()
