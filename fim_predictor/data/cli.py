@@ -49,6 +49,19 @@ def _grid(values: list[float]) -> GridSpec:
     return GridSpec(height=int(h), width=int(w), resolution=res)
 
 
+def _source_options(args: argparse.Namespace) -> SourceOptions:
+    """The source of ``fim data build`` / ``fim data minari`` from their shared arguments."""
+    return SourceOptions(
+        source=args.source,
+        inputs=tuple(args.input),
+        targets=args.targets,
+        env_ids=tuple(args.env_ids),
+        episodes=args.episodes,
+        seed=args.seed,
+        episode_seconds=args.episode_seconds,
+    )
+
+
 def make_parser() -> argparse.ArgumentParser:
     """The argument parser (also used to render ``--help``)."""
     parser = argparse.ArgumentParser(prog="python -m fim_predictor.data", description=__doc__)
@@ -127,15 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.grid is not None:
             overrides["grid"] = _grid(args.grid)
         config = replace(config, **overrides)
-        options = SourceOptions(
-            source=args.source,
-            inputs=tuple(args.input),
-            targets=args.targets,
-            env_ids=tuple(args.env_ids),
-            episodes=args.episodes,
-            seed=args.seed,
-            episode_seconds=args.episode_seconds,
-        )
+        options = _source_options(args)
         summary = build_dataset(
             options,
             config,
@@ -208,15 +213,7 @@ def _minari(args: argparse.Namespace) -> int:
             units = file_units(args.input, targets=args.targets)
             source = f"files {args.input}"
         else:
-            options = SourceOptions(
-                source=args.source,
-                inputs=tuple(args.input),
-                targets=args.targets,
-                env_ids=tuple(args.env_ids),
-                episodes=args.episodes,
-                seed=args.seed,
-                episode_seconds=args.episode_seconds,
-            )
+            options = _source_options(args)
             units = [SceneUnit(_unit_name(unit), partial(_unit_pairs, options, unit)) for unit in plan_units(options)]
             source = json.dumps(options.as_dict())
             if not units:
