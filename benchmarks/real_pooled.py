@@ -190,15 +190,12 @@ def plan_ngsim(root: Path) -> PooledSplit:
         f"ones; {real.NGSIM_EVAL} evaluates; 1 s history, a window every 0.5 s",
     )
     folder = root / "commonroad_ngsim"
-    train = real.read_counted(
-        split,
-        real.NGSIM_TRAIN,
-        lambda: _native(load_commonroad(folder / f"{real.NGSIM_TRAIN}.xml"), real.NGSIM_TRAIN, h),
-    )
-    split.train, split.val = _by_time(split, train, NGSIM_VAL_FROM)
-    split.eval = real.read_counted(
-        split, real.NGSIM_EVAL, lambda: _native(load_commonroad(folder / f"{real.NGSIM_EVAL}.xml"), real.NGSIM_EVAL, h)
-    )
+
+    def read(name: str) -> list[real.Window]:
+        return real.read_counted(split, name, lambda: _native(load_commonroad(folder / f"{name}.xml"), name, h))
+
+    split.train, split.val = _by_time(split, read(real.NGSIM_TRAIN), NGSIM_VAL_FROM)
+    split.eval = read(real.NGSIM_EVAL)
     return split
 
 
