@@ -30,7 +30,7 @@ Scene sets: highway-env ``highway-v0`` scenes generated with seed 31000 (trainin
 seed; the real datasets as ``benchmarks/real_pooled.py`` splits them (Waymo and NGSIM by scene, INTERACTION and AV2
 by time), training windows for fitting and its evaluation windows held out.
 
-    .venv/bin/python benchmarks/irl_learners.py                  # the default run (about 30 min on one core)
+    .venv/bin/python benchmarks/irl_learners.py                  # the default run (17 min on one core, 2026-12)
     .venv/bin/python benchmarks/irl_learners.py --quick          # a smoke run (under a minute)
 
 It writes ``<out>/results.json`` and ``results.md`` (default ``runs/irl_learners``).
@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import sys
+import math
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -50,10 +50,7 @@ from typing import Any
 import numpy as np
 import torch
 
-if "benchmarks" not in sys.modules:  # run as a file: the repository root makes `benchmarks` importable
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._common import ROOT, command_line, describe_machine, load_average, machine_info, write_report  # noqa: E402
+from benchmarks._common import ROOT, command_line, describe_machine, load_average, machine_info, write_report
 
 __all__ = [
     "LEARNERS",
@@ -154,7 +151,7 @@ def make_env(unit: Unit, *, reward: Any = None, observation: str = "cell"):
 
 
 def build_demo_set(units: Iterable[Unit], *, limit: int | None = None) -> DemoSet:
-    """Stack the demonstrations of ``units`` (at most ``limit``); targets without a usable demo are counted.
+    """Stack the demonstrations of ``units`` (at most ``limit``, evenly along them); unusable targets are counted.
 
     A unit is left out when its env cannot be built (e.g. a scene without lanes) or its target has no future move
     on the grid (a standing target's demo is all stay).
@@ -162,8 +159,6 @@ def build_demo_set(units: Iterable[Unit], *, limit: int | None = None) -> DemoSe
     feats, demos, lengths, starts, futures, kept = [], [], [], [], [], []
     skipped: dict[str, int] = {}
     for unit in units:
-        if limit is not None and len(kept) >= limit:
-            break
         try:
             env = make_env(unit)
         except Exception as error:  # noqa: BLE001 - a benchmark counts what it cannot use
@@ -181,11 +176,17 @@ def build_demo_set(units: Iterable[Unit], *, limit: int | None = None) -> DemoSe
         kept.append(unit)
     if not kept:
         raise ValueError(f"no usable demonstration among the units (skipped: {skipped})")
+    rows = np.arange(len(kept))
+    if limit is not None and len(kept) > limit:
+        rows = np.linspace(0, len(kept) - 1, limit).round().astype(int)  # evenly along the units, in order
+        skipped[f"over the limit of {limit}"] = len(kept) - limit
+    feats, demos, lengths, starts = (np.stack([x[r] for r in rows]) for x in (feats, demos, lengths, starts))
+    futures, kept = [futures[r] for r in rows], [kept[r] for r in rows]
     return DemoSet(
-        features=torch.as_tensor(np.stack(feats), dtype=torch.float32),
-        demo=torch.as_tensor(np.stack(demos), dtype=torch.long),
-        length=torch.as_tensor(lengths, dtype=torch.long),
-        start=torch.as_tensor(np.asarray(starts), dtype=torch.long),
+        features=torch.as_tensor(feats, dtype=torch.float32),
+        demo=torch.as_tensor(demos, dtype=torch.long),
+        length=torch.as_tensor(np.asarray(lengths), dtype=torch.long),
+        start=torch.as_tensor(starts, dtype=torch.long),
         future=futures,
         units=kept,
         skipped=skipped,
@@ -328,21 +329,22 @@ def fit_learner(
     from fim_irl import fit_behaviour_cloning, fit_deep_maxent, fit_linear_maxent
 
     t0 = time.perf_counter()
+    epochs = max(1, math.ceil(args.min_steps / math.ceil(len(train) / 32)))  # at least min_steps Adam steps
     common = {"demo_path": train.demo, "start": train.start, "horizon": HORIZON, "demo_length": train.length}
     if learner == "linear MaxEnt":
-        fit = fit_linear_maxent(train.features.double(), steps=args.linear_steps, lr=0.1, **common)
+        fit = fit_linear_maxent(train.features, steps=args.linear_steps, lr=0.1, **common)
         reward = torch.einsum("bfhw,f->bhw", held.features, fit.weights.float())
         return Fitted(reward, None, time.perf_counter() - t0)
     if learner == "deep MaxEnt":
         fit = fit_deep_maxent(
-            features=train.features, epochs=args.deep_epochs, batch_size=32, lr=3e-3, seed=seed, **common
+            features=train.features, epochs=max(args.deep_epochs, epochs), batch_size=32, lr=3e-3, seed=seed, **common
         )
         return Fitted(fit.reward(held.features), None, time.perf_counter() - t0)
     if learner == "QIRL (FiM)":
         return Fitted(qirl(held), None, time.perf_counter() - t0)
     if learner == "BC":
         fit = fit_behaviour_cloning(
-            features=train.features, epochs=args.bc_epochs, batch_size=32, lr=3e-3, seed=seed, **common
+            features=train.features, epochs=max(args.bc_epochs, epochs), batch_size=32, lr=3e-3, seed=seed, **common
         )
         return Fitted(None, fit, time.perf_counter() - t0)
     raise ValueError(f"unknown learner {learner!r}; expected one of {LEARNERS}")
@@ -466,6 +468,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--linear-steps", type=int, default=None)
     parser.add_argument("--deep-epochs", type=int, default=None)
     parser.add_argument("--bc-epochs", type=int, default=None)
+    parser.add_argument("--min-steps", type=int, default=None, help="deep MaxEnt / BC: at least this many steps")
     parser.add_argument("--ppo-scenes", type=int, default=None, help="held-out demos PPO trains on, per learner")
     parser.add_argument("--ppo-steps", type=int, default=None, help="PPO timesteps per run")
     args = parser.parse_args(argv)
@@ -478,8 +481,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "linear_steps": 10 if q else 150,
         "deep_epochs": 2 if q else 30,
         "bc_epochs": 2 if q else 30,
-        "ppo_scenes": 1 if q else 2,
-        "ppo_steps": 256 if q else 4096,
+        "min_steps": 0 if q else 300,
+        "ppo_scenes": 1 if q else 3,
+        "ppo_steps": 256 if q else 8192,
     }
     for key, value in defaults.items():
         if getattr(args, key) is None:
@@ -504,8 +508,8 @@ def load_dataset(name: str, args: argparse.Namespace) -> tuple[DemoSet, DemoSet,
         train, held, how = real_units(name, shared_data_root())
     check_disjoint(train, held)
     return (
-        build_demo_set(spread(train, 4 * args.train_demos), limit=args.train_demos),
-        build_demo_set(spread(held, 4 * args.held_demos), limit=args.held_demos),
+        build_demo_set(spread(train, 3 * args.train_demos), limit=args.train_demos),
+        build_demo_set(spread(held, 3 * args.held_demos), limit=args.held_demos),
         how,
     )
 
@@ -572,7 +576,8 @@ def report(results: dict[str, Any], args: argparse.Namespace) -> str:
             f"{ROLLOUTS}; metres. PPO: {args.ppo_steps} steps on each of the first {args.ppo_scenes} held-out "
             "demos' env with the learned reward map, its greedy path (BC: no reward). Linear MaxEnt: "
             f"{args.linear_steps} full-batch Adam steps (deterministic: its seeds differ only in rollouts and PPO); "
-            f"deep MaxEnt: {args.deep_epochs} epochs of RewardCNN; BC: {args.bc_epochs} epochs; QIRL: the shipped "
+            f"deep MaxEnt: {args.deep_epochs} epochs of RewardCNN, BC: {args.bc_epochs} epochs (both batches of 32, "
+            f"Adam 3e-3, at least {args.min_steps} steps on a small training set); QIRL: the shipped "
             "`highway` checkpoint on highway-env, `real` on the real datasets (not fitted here).",
             "",
             splits,

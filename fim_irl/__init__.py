@@ -6,7 +6,9 @@ solvers (:func:`soft_value_iteration`, :func:`state_visitation`, :func:`maxent_i
 are :func:`maxent_nll`, of a finished solve; every loss and learner takes them from there.
 """
 
-from .learners import DeepMaxEntResult, LinearMaxEntResult, feature_counts, fit_deep_maxent, fit_linear_maxent
+from .behaviour_cloning import BCPolicy, BCResult, fit_behaviour_cloning
+from .deep_maxent import DeepMaxEntResult, RewardCNN, fit_deep_maxent
+from .learners import LinearMaxEntResult, feature_counts, fit_linear_maxent
 from .loss import DemoPath, demo_visitation, maxent_irl_loss, maxent_nll, prepare_demo
 from .moves import MOVES_4, MOVES_8, STAY, action_mask, moves_tensor, step_cells
 from .rollouts import MostLikelyPath, Rollouts, cells_to_metres, most_likely_path, sample_rollouts
@@ -16,10 +18,13 @@ __all__ = [
     "MOVES_4",
     "MOVES_8",
     "STAY",
+    "BCPolicy",
+    "BCResult",
     "DeepMaxEntResult",
     "DemoPath",
     "LinearMaxEntResult",
     "MostLikelyPath",
+    "RewardCNN",
     "Rollouts",
     "SoftVIResult",
     "Visitation",
@@ -27,6 +32,7 @@ __all__ = [
     "cells_to_metres",
     "demo_visitation",
     "feature_counts",
+    "fit_behaviour_cloning",
     "fit_deep_maxent",
     "fit_linear_maxent",
     "maxent_irl_loss",

@@ -1,4 +1,4 @@
-"""MaxEnt IRL learners on grid MDPs: linear (Ziebart et al. 2008) and deep (any ``nn.Module`` reward).
+"""MaxEnt IRL learners on grid MDPs: linear (Ziebart et al. 2008); the deep one is :mod:`fim_irl.deep_maxent`.
 
 Both fit a reward to demonstrations: scene ``n`` has per-cell features ``features[n] [F, H, W]``, a start cell
 and a demo path (conventions of :func:`fim_irl.prepare_demo`). Several demos of one scene are passed as several
@@ -19,7 +19,7 @@ from .loss import DemoPath, maxent_nll, prepare_demo
 from .moves import MOVES_8
 from .soft_vi import soft_value_iteration, visitation_frequency
 
-__all__ = ["DeepMaxEntResult", "LinearMaxEntResult", "feature_counts", "fit_deep_maxent", "fit_linear_maxent"]
+__all__ = ["LinearMaxEntResult", "feature_counts", "fit_linear_maxent"]
 
 Objective = Callable[[torch.Tensor, torch.Tensor | None], tuple[float, torch.Tensor, torch.Tensor]]
 """A linear learner's objective: ``(theta [F], demo rows [b] or None: all)`` to the mean NLL of those demos and
@@ -69,21 +69,6 @@ class LinearMaxEntResult:
     def reward(self, features: torch.Tensor) -> torch.Tensor:
         """``[B, H, W]`` reward of ``features [B, F, H, W]`` under the learned weights."""
         return torch.einsum("bfhw,f->bhw", features, self.weights.to(features.dtype))
-
-
-@dataclass
-class DeepMaxEntResult:
-    """Result of :func:`fit_deep_maxent`.
-
-    Attributes:
-        model: The trained module (the same object that was passed in).
-        history: Mean loss per epoch.
-        step_losses: Loss of every mini-batch step.
-    """
-
-    model: nn.Module
-    history: list[float] = field(default_factory=list)
-    step_losses: list[float] = field(default_factory=list)
 
 
 def _check_features(features: object, layout: str) -> None:
@@ -323,85 +308,4 @@ def _descend(
     result.weights = theta.detach().clone()
     result.expected_counts = exp_c
     result.empirical_counts = emp
-    return result
-
-
-def fit_deep_maxent(
-    model: nn.Module,
-    *,
-    features: torch.Tensor,
-    demo_path: torch.Tensor,
-    start: torch.Tensor,
-    horizon: int,
-    valid: torch.Tensor | None = None,
-    demo_length: torch.Tensor | None = None,
-    moves: Sequence[Sequence[int]] | torch.Tensor = MOVES_8,
-    epochs: int = 20,
-    batch_size: int = 32,
-    lr: float = 1e-2,
-    weight_decay: float = 0.0,
-    generator: torch.Generator | None = None,
-    optimizer: torch.optim.Optimizer | None = None,
-    callback: Callable[[int, float], None] | None = None,
-) -> DeepMaxEntResult:
-    """Deep MaxEnt IRL: any module mapping features ``[b, F, H, W]`` to a reward ``[b, H, W]``.
-
-    Each epoch shuffles the demos with ``generator`` and takes one Adam step per mini-batch on the mean
-    :func:`fim_irl.maxent_nll` of the demos (the value of :func:`fim_irl.maxent_irl_loss`; analytic gradient
-    ``SVF - demo counts`` back-propagated into the module).
-    Runs are deterministic for a given generator seed and model initialisation (seed torch before building
-    the model).
-
-    Args:
-        model: ``nn.Module``; its output ``[b, H, W]`` or ``[b, 1, H, W]`` is the reward.
-        features: ``[N, F, H, W]`` float features.
-        demo_path: ``[N, Ld, 2]`` demo cells.
-        start: ``[N, 2]`` long start cells.
-        horizon: ``T >= 1``.
-        valid: Optional ``[N, H, W]`` bool mask.
-        demo_length: Optional ``[N]`` demo lengths.
-        moves: Move set.
-        epochs: Passes over the demos.
-        batch_size: Demos per step.
-        lr: Adam learning rate (ignored when ``optimizer`` is given).
-        weight_decay: Adam weight decay.
-        generator: ``torch.Generator`` for shuffling.
-        optimizer: Optional optimizer over ``model.parameters()``.
-        callback: Called as ``callback(epoch, mean_loss)`` after each epoch.
-
-    Returns:
-        :class:`DeepMaxEntResult`.
-
-    Raises:
-        ValueError: On bad inputs or a model output of the wrong shape.
-    """
-    d = _check_demos(features, demo_path, start, horizon, valid, demo_length, moves)
-    N, _, H, W = features.shape
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
-    opt = optimizer or torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
-    result = DeepMaxEntResult(model=model)
-    for epoch in range(epochs):
-        perm = torch.randperm(N, generator=generator).to(features.device)
-        total, count = 0.0, 0
-        for b0 in range(0, N, batch_size):
-            idx = perm[b0 : b0 + batch_size]
-            r = model(features[idx])
-            if r.ndim == 4 and r.shape[1] == 1:
-                r = r[:, 0]
-            if tuple(r.shape) != (len(idx), H, W):
-                raise ValueError(f"model must map [b, F, H, W] to a reward [b, H, W], got {tuple(r.shape)}")
-            v = None if d.valid is None else d.valid[idx]
-            solved = soft_value_iteration(r.detach(), horizon=d.horizon, valid=v, moves=moves, start=d.start[idx])
-            loss = maxent_nll(r, solved=solved, counts=d.demo.counts[idx].to(r.dtype)).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            lv = float(loss.detach())
-            result.step_losses.append(lv)
-            total += lv * len(idx)
-            count += len(idx)
-        result.history.append(total / count)
-        if callback is not None:
-            callback(epoch, result.history[-1])
     return result
