@@ -34,6 +34,7 @@ highway-env ``data/``.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import math
@@ -164,7 +165,7 @@ class _Run:
     """State of one training run (one per process)."""
 
     def __init__(self, config: dict[str, Any], resume: str | None) -> None:
-        self.config = config
+        self.config = config = copy.deepcopy(config)  # the run resolves names in it (train.init_from); not the caller's
         t = config["train"]
         if t["threads"]:
             torch.set_num_threads(int(t["threads"]))
