@@ -19,8 +19,8 @@ Convention for the pages under ``docs/`` (``docs/guides/docs.md`` says the same 
 - ``docs/install`` commands that install are slow: ``bash scripts/install.sh`` runs in a copy of the working tree
   (tracked and untracked files, no ``.venv``) so that it cannot touch the project's environment.
 
-Runtime (2-core CPU, 2026-12): the strict build about 20 s; the fast blocks of every page took 930 s in all under
-load, so the six heaviest pages (:data:`HEAVY_PAGES`, 760 s of it) run their fast blocks only with ``-m slow``.
+Runtime (2-core CPU, 2026-12): the strict build about 20 s; the fast blocks of every page about 1.5 minutes on an
+idle machine (the six heaviest pages 62 s of it), but 930 s beside two other jobs on the two cores.
 """
 
 from __future__ import annotations
@@ -305,27 +305,13 @@ def test_strict_build_fails_on_broken_link_and_bad_docstring(tmp_path):
     assert "missing.md" in done.stderr and "'b'" in done.stderr, done.stderr
 
 
-HEAVY_PAGES = {
-    "guides/grid-mdp.md",
-    "guides/predicting.md",
-    "guides/evaluating.md",
-    "guides/minari.md",
-    "guides/building.md",
-    "guides/sb3.md",
-}
-"""Pages whose fast blocks together take 1-3 minutes each on the 2-core CPU (930 s for all pages, measured under
-load): their fast-blocks test is marked slow, so CI keeps its budget; ``pytest -m slow`` runs them."""
-FAST_PAGES = [
-    pytest.param(p, marks=pytest.mark.slow) if page_id(p) in HEAVY_PAGES else p
-    for p in pages()
-    if any(b.mark == "fast" for b in runnable(p))
-]
+FAST_PAGES = [p for p in pages() if any(b.mark == "fast" for b in runnable(p))]
 SLOW_PAGES = [p for p in pages() if any(b.mark == "slow" for b in runnable(p))]
 
 
-@pytest.mark.parametrize("page", FAST_PAGES, ids=lambda p: page_id(p) if isinstance(p, Path) else str(p))
+@pytest.mark.parametrize("page", FAST_PAGES, ids=page_id)
 def test_page_fast_blocks(page, tmp_path, shared_copy):
-    """The page's fast blocks, in order, in one scratch folder (a heavy page's only with ``-m slow``)."""
+    """The page's fast blocks, in order, in one scratch folder."""
     work = scratch_root(tmp_path, shared_copy)
     for block in runnable(page):
         if block.mark == "fast":
