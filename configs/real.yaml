@@ -10,6 +10,14 @@
 #   .venv/bin/python benchmarks/real_pooled.py --ship            # and export the seed chosen on validation
 # By hand, on shards of one's own:
 #   python -m fim_predictor.train --config configs/real.yaml --set data.train=TRAIN data.val=VAL
+#
+# decoder.fixed_mode_motion (added 2026-12-24 19:04 UTC, written here before any score of it was read): the fixed
+# lane candidate's logit adds a learned term of the target's observed motion, so that a parked target can put its
+# probability on the exact extrapolation. Rule: this recipe replaces the one without it (its six runs of
+# 2026-12-24 16:06 UTC, best pooled validation brier-minFDE_6 1.643, fine-tuned seed 1) only if one of its runs
+# validates lower than 1.643 on the same pooled validation split; the file shipped is then choose_run's pick among
+# its runs (benchmarks/real_pooled.py), calibrated on that split as before. Otherwise the term is switched off again
+# and fim_real.pt stays as it is.
 out: runs/real
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
@@ -18,7 +26,8 @@ model:
   qirl: {num_rollouts_train: 32, num_rollouts_eval: 64}
   ogm: {base_channels: 16}
   decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3, anchor: blend, grt_query: true,
-            lane_anchor: true, lane_scores: true, member_weights: true, fixed_mode: lane}
+            lane_anchor: true, lane_scores: true, member_weights: true, fixed_mode: lane,
+            fixed_mode_motion: true}
 data:
   source: shards
   train: null

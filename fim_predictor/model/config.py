@@ -223,6 +223,10 @@ class DecoderConfig:
             candidate's trajectory gets no learned offset, and its probability comes from the same score head as
             the others' (its features are a learned embedding plus the mean proposal feature, its share the
             proposals nearer to it than to every cluster mean).
+        fixed_mode_motion: The fixed candidate's logit adds a learned term of the target's observed motion (its
+            current speed, how far it moved over the observed history, how much history is observed;
+            :class:`~fim_predictor.model.fixed_mode.FixedModeMotionScore`), which starts at zero. Needs
+            ``fixed_mode``; off in checkpoints made before it.
         proposal_context_attention: Proposal queries also cross-attend to the context tokens (always on for
             ``reasoner="none"``, where it is their only input).
         kmeans_iterations: Lloyd iterations of the clustering (fixed, deterministic).
@@ -281,6 +285,7 @@ class DecoderConfig:
     refine_pose_bias: bool = False
     member_weights: bool = False
     fixed_mode: FixedMode = "none"
+    fixed_mode_motion: bool = False
     proposal_context_attention: bool = True
     kmeans_iterations: int = 10
     clustering: Clustering = "kmeans"
@@ -313,6 +318,8 @@ class DecoderConfig:
             raise ValueError(f"fixed_mode must be 'none', 'cv' or 'lane', got {self.fixed_mode!r}")
         if self.fixed_mode != "none" and self.num_modes < 2:
             raise ValueError("fixed_mode needs num_modes >= 2 (one fixed candidate beside the learned modes)")
+        if self.fixed_mode_motion and self.fixed_mode == "none":
+            raise ValueError("fixed_mode_motion needs a fixed_mode ('cv' or 'lane'), got fixed_mode='none'")
         if not (math.isfinite(self.score_temperature) and self.score_temperature > 0):
             raise ValueError(f"score_temperature must be a finite number > 0, got {self.score_temperature}")
         if not self.nms_radius > 0:

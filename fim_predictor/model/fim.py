@@ -22,7 +22,7 @@ from fim_predictor.model.config import FiMConfig
 from fim_predictor.model.context_encoder import Context, ContextEncoder, agent_poses, lane_poses
 from fim_predictor.model.contract import check_compatible
 from fim_predictor.model.cross_attention_reasoner import CrossAttentionReasoner
-from fim_predictor.model.fixed_mode import FixedModeToken, shares_with_candidate
+from fim_predictor.model.fixed_mode import FixedModeMotionScore, FixedModeToken, observed_motion, shares_with_candidate
 from fim_predictor.model.grid_queries import GridQueries
 from fim_predictor.model.lane_scores import LANE_SCORE_FEATURES, lane_relation
 from fim_predictor.model.map_encoder import MapEncoder
@@ -172,6 +172,7 @@ class FiMModel(nn.Module):
             )
         self.member_weights = MemberWeights(c) if dec.refinement and dec.member_weights else None
         self.fixed_mode_token = FixedModeToken(c) if dec.fixed_mode != "none" else None
+        self.fixed_mode_motion = FixedModeMotionScore() if dec.fixed_mode_motion else None
         self.proposal_score_head = None
         if not dec.refinement:
             self.proposal_score_head = ScoreHead(c, relative=dec.relative_scores, lane_features=lane_features)
@@ -351,6 +352,10 @@ class FiMModel(nn.Module):
                 trajectories = centres  # [B, K, Tf, 2]
                 lane = self.mode_lane_relation(batch, centres, lanes=lanes)  # [B, K, G] or None
                 logits = self.proposal_score_head(features, fraction, lane)  # [B, K]
+        if fixed is not None and self.fixed_mode_motion is not None:
+            motion = observed_motion(batch.agent_features, batch.agent_mask).to(logits.dtype)  # [B, 3]
+            fixed_logit = logits[:, -1:] + self.fixed_mode_motion(motion)[:, None]  # [B, 1]
+            logits = torch.cat([logits[:, :-1], fixed_logit], dim=1)  # [B, K]
         occupancy = None
         if self.occupancy_head is not None:
             with record_function("fim/occupancy"):
