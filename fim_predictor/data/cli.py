@@ -17,6 +17,8 @@ from fim_predictor.data.sources import SOURCES, SourceOptions, plan_units, unit_
 
 # The new real-data sources take the preset of the same rate and nearest horizons (Waymo: 10 Hz, 1.1 s + 8 s;
 # INTERACTION and CommonRoad/NGSIM: 10 Hz, 1 s + 3 s or more); --preset and the step options override it.
+# ScenarioNet holds datasets of both rates: its default follows the dataset of the first scenario found
+# (:func:`default_preset`), nuScenes (2 Hz keyframes) or any 10 Hz one (Waymo, Argoverse 2, ...).
 _DEFAULT_PRESET = {
     "av2": "av2",
     "scenarionet": "nuscenes",
@@ -25,6 +27,27 @@ _DEFAULT_PRESET = {
     "interaction": "highway",
     "commonroad": "highway",
 }
+
+
+def default_preset(source: str, inputs: list[str]) -> str:
+    """The preset a build of ``source`` takes without ``--preset``.
+
+    For ``scenarionet`` it is read from the first scenario file of ``inputs`` (sorted paths): ``"nuscenes"`` for a
+    nuScenes scenario, ``"av2"`` (10 Hz, 2 s of history) for any other dataset; the table's ``"nuscenes"`` where no
+    file can be read (the build then counts that file as bad).
+    """
+    if source != "scenarionet":
+        return _DEFAULT_PRESET[source]
+    units = plan_units(SourceOptions(source=source, inputs=tuple(inputs)))
+    if units:
+        from fim_env.scenes.scenarionet import load_scenarionet
+
+        try:
+            scene = load_scenarionet(units[0]["path"])
+        except Exception:  # noqa: BLE001 (a bad first file is the build's to report, by name)
+            return _DEFAULT_PRESET[source]
+        return "nuscenes" if scene.source == "scenarionet/nuscenes" else "av2"
+    return _DEFAULT_PRESET[source]
 
 
 def _positive_int(text: str) -> int:
@@ -71,7 +94,11 @@ def make_parser() -> argparse.ArgumentParser:
     build.add_argument("--source", choices=SOURCES, required=True)
     build.add_argument("--input", nargs="*", default=[], help="files or folders (all sources but highway)")
     build.add_argument("--out", required=True, help="output folder; an unfinished build there is resumed")
-    build.add_argument("--preset", choices=sorted(PRESETS), help="sample settings (default: by source)")
+    build.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="sample settings (default: by source; ScenarioNet: by the dataset of its first scenario, nuscenes or av2)",
+    )
     build.add_argument("--targets", choices=("focal", "all"), default="focal")
     build.add_argument("--env-ids", nargs="*", default=list(SourceOptions.env_ids), help="highway-env ids (highway)")
     build.add_argument("--episodes", type=int, default=10, help="episodes per env id (highway)")
@@ -128,7 +155,15 @@ def main(argv: list[str] | None = None) -> int:
         return _info(Path(args.root))
     if args.command == "minari":
         return _minari(args)
-    config = preset(args.preset or _DEFAULT_PRESET[args.source])
+    if args.preset is None:
+        args.preset = default_preset(args.source, list(args.input))
+        if args.source == "scenarionet":
+            print(
+                f"scenarionet: sample settings of preset {args.preset!r} (by the first scenario's dataset; "
+                "--preset sets another)",
+                file=sys.stderr,
+            )
+    config = preset(args.preset)
     overrides = {
         key: getattr(args, key)
         for key in ("history_steps", "future_steps", "long_future_steps", "demo_future_steps", "plan_horizon")
