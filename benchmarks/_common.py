@@ -51,8 +51,9 @@ ROOT = Path(__file__).resolve().parents[1]
 """The repository root (the folder holding ``benchmarks/``, ``configs/`` and the packages)."""
 BENCHMARKS = ROOT / "benchmarks"
 """This folder."""
-RESULTS = BENCHMARKS / "RESULTS.md"
-"""The results file every benchmark appends its own section to."""
+RESULTS = Path(os.environ.get("FIM_RESULTS") or BENCHMARKS / "RESULTS.md")
+"""The results file every benchmark appends its own section to (``$FIM_RESULTS`` names another, as the docs tests
+do so that the commands they run leave the repository's file alone)."""
 HIGHWAY_ENVS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 """The four highway-env scenario types the benchmarks generate scenes from, in the order they cycle through."""
 

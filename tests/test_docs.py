@@ -169,6 +169,7 @@ def run_block(block: Block, cwd: Path, timeout: float) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
     env["MPLCONFIGDIR"] = str(cwd / ".mpl")
     env.pop("FIM_SHARED_DATA", None)  # the pages name ../shared/data; the scratch folder has it
+    env["FIM_RESULTS"] = str(cwd / "RESULTS.md")  # a benchmark's section lands there, not in the repository's file
     if RUN_LANGUAGES[block.language] == "bash":
         command = ["bash", "-e", "-o", "pipefail", "-c", block.code]
     else:
@@ -319,6 +320,7 @@ def test_page_fast_blocks(page, tmp_path, shared_copy):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(0)  # not the suite's 900 s: each block has its own SLOW_TIMEOUT
 @pytest.mark.parametrize("page", SLOW_PAGES, ids=page_id)
 def test_page_all_blocks(page, tmp_path, shared_copy):
     """All the page's fast and slow blocks, in order; an installing block runs in a fresh copy of the tree."""
