@@ -18,6 +18,15 @@
 # validates lower than 1.643 on the same pooled validation split; the file shipped is then choose_run's pick among
 # its runs (benchmarks/real_pooled.py), calibrated on that split as before. Otherwise the term is switched off again
 # and fim_real.pt stays as it is.
+# Result (19:33 UTC): fine-tuned seed 1 validated at 1.623, so the term stays and that run shipped.
+#
+# decoder.lane_lateral_rate: 0.5 (added 2026-12-24 19:38 UTC, written here before any score of it was read): the
+# lane-following paths (the lane anchor, the fixed lane mode, the lane scores) close on the lane centre by at most
+# 0.5 m per metre driven, so a stopped target stays where it stands instead of sliding onto its lane's centre over
+# 2 s (on the pooled validation split the fixed lane mode ended 0.43 m from the truth of the targets that move less
+# than 1 m, constant velocity 0.13 m). Rule: this recipe replaces the one without it (best pooled validation 1.623)
+# only if one of its runs validates lower than 1.623 on the same split; then choose_run picks among its runs and the
+# pick is calibrated and shipped as before. Otherwise the rate is removed again and fim_real.pt stays.
 out: runs/real
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
@@ -27,7 +36,7 @@ model:
   ogm: {base_channels: 16}
   decoder: {head: bimamba, mamba_layers: 2, mamba_state: 8, token_stride: 3, anchor: blend, grt_query: true,
             lane_anchor: true, lane_scores: true, member_weights: true, fixed_mode: lane,
-            fixed_mode_motion: true}
+            fixed_mode_motion: true, lane_lateral_rate: 0.5}
 data:
   source: shards
   train: null

@@ -219,6 +219,7 @@ def lane_branch_paths(
     geometry: LaneGeometry | None = None,
     reach_margin: float | None = None,
     cache: MutableMapping[bytes, tuple[np.ndarray, int]] | None = None,
+    lateral_per_metre: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The target's current speed along each branch of its current lane (the lane-following paths).
 
@@ -236,6 +237,9 @@ def lane_branch_paths(
         cache: A mapping that keeps each sample's result under a digest of everything it depends on (its lane
             pieces, state, ``dt``, ``Tf`` and the arguments), so a sample seen again (the next epoch) costs a
             lookup. The results are the same with and without it.
+        lateral_per_metre: If set, the lateral offset closes by at most this many metres per metre driven: a
+            vehicle moves sideways only as it drives on (0.5 is a path about 27 degrees off the lane), so a
+            stopped one stays where it is instead of sliding onto the lane centre. None: the time decay alone.
 
     Returns:
         ``(paths [B, M, Tf, 2], count [B])`` float32 / long on the batch's device: ``count`` branches were
@@ -247,6 +251,8 @@ def lane_branch_paths(
     """
     if max_branches < 1:
         raise ValueError(f"max_branches must be >= 1, got {max_branches}")
+    if lateral_per_metre is not None and not lateral_per_metre > 0:
+        raise ValueError(f"lateral_per_metre must be > 0 or None, got {lateral_per_metre}")
     geo = geometry or LaneGeometry()
     dt_t = _resolve_dt(batch, dt)
     cv = constant_velocity(batch, num_modes=1, dt=dt_t, min_speed=min_speed)[0]  # [B, 1, Tf, 2]
@@ -261,7 +267,7 @@ def lane_branch_paths(
     out = cv.double().cpu().numpy().repeat(max_branches, axis=1)  # [B, M, Tf, 2] fallback: constant velocity
     count = np.zeros(b, dtype=np.int64)
     steps = np.arange(1, tf + 1, dtype=np.float64)
-    settings = repr((max_branches, settle_seconds, reach_margin, geo, tf)).encode()
+    settings = repr((max_branches, settle_seconds, reach_margin, geo, tf, lateral_per_metre)).encode()
     for i in range(b):
         pieces = lanes[i, : int(lane_counts[i])]
         key = None
@@ -281,7 +287,10 @@ def lane_branch_paths(
         branches, offset = current_lane_branches(pieces, starts[i], direction, geo_i)
         if branches:
             seconds = steps * float(step_dt[i])
-            lateral = offset * np.clip(1.0 - seconds / settle_seconds, 0.0, None)
+            lateral = offset * np.clip(1.0 - seconds / settle_seconds, 0.0, None)  # [Tf]
+            if lateral_per_metre is not None:  # no closer to the centre than the distance driven allows
+                reach = np.maximum(abs(offset) - lateral_per_metre * speed * steps, 0.0)  # [Tf]
+                lateral = np.sign(offset) * np.maximum(np.abs(lateral), reach)  # [Tf]
             paths = [_along(line, speed * steps, lateral) for line in branches[:max_branches]]
             count[i] = len(paths)
             out[i] = np.stack(paths + [paths[0]] * (max_branches - len(paths)))

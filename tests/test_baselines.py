@@ -291,3 +291,29 @@ def test_labels_without_a_lane_and_bad_arguments():
     assert scenario_type("highway-env/roundabout-v0") == "roundabout-v0" and scenario_type("av2") == "av2"
     line = np.array([[0.0, 0.0], [10.0, 0.0]])
     assert np.allclose(polyline_distance(np.array([[5.0, 2.0], [20.0, -3.0], [-4.0, 3.0]]), line), [2.0, 3.0, 5.0])
+
+
+def offset_batch(speed: float, offset: float = 1.2):
+    """An agent at ``offset`` m left of a straight lane along +x, driving along it at ``speed`` (50 steps, 10 Hz)."""
+    x = speed * (np.arange(50) - 19) / 10.0
+    track = np.stack([x, np.full(50, offset)], axis=1)
+    lane = np.stack([np.linspace(-200.0, 300.0, 501), np.zeros(501)], axis=1)
+    return collate_samples([build_sample(track_scene(track, [lane]), 0, LANE_CONFIG)])
+
+
+def test_lateral_rate_keeps_a_stopped_vehicle_where_it_is():
+    parked = offset_batch(speed=0.0)
+    drift, count = lane_branch_paths(parked, max_branches=1)
+    assert count.tolist() == [1]
+    torch.testing.assert_close(drift[0, 0, -1], torch.tensor([0.0, -1.2]), atol=1e-5, rtol=0)  # slid onto the lane
+    still, _ = lane_branch_paths(parked, max_branches=1, lateral_per_metre=0.5)
+    torch.testing.assert_close(still, torch.zeros_like(still), atol=1e-6, rtol=0)  # it stays where it stands
+    slow = offset_batch(speed=0.5)  # 1.5 m driven in 3 s allow 0.75 m of the 1.2 m back to the lane
+    paths, _ = lane_branch_paths(slow, max_branches=1, lateral_per_metre=0.5)
+    torch.testing.assert_close(paths[0, 0, -1], torch.tensor([1.5, -0.75]), atol=1e-4, rtol=0)
+    fast = offset_batch(speed=10.0)  # the 2 s decay is slower than the rate allows: nothing changes
+    torch.testing.assert_close(
+        lane_branch_paths(fast, max_branches=1, lateral_per_metre=0.5)[0], lane_branch_paths(fast, max_branches=1)[0]
+    )
+    with pytest.raises(ValueError, match="lateral_per_metre"):
+        lane_branch_paths(parked, max_branches=1, lateral_per_metre=0.0)

@@ -121,3 +121,15 @@ def test_motion_term_moves_only_the_fixed_logit() -> None:
     out = model(batch, generator=torch.Generator().manual_seed(1))
     torch.testing.assert_close(out.logits[:, :-1], base.logits[:, :-1], rtol=0, atol=0)
     torch.testing.assert_close(out.logits[:, -1], base.logits[:, -1] + 2.5)
+
+
+def test_lane_lateral_rate_reaches_the_fixed_mode() -> None:
+    config = tiny_config(decoder=tiny_decoder(fixed_mode="lane", lane_lateral_rate=0.5))
+    torch.manual_seed(5)
+    model = FiMModel(config).eval()
+    batch = tiny_batch(config, speed=3.0)
+    out = model(batch, generator=torch.Generator().manual_seed(1))
+    want = lane_anchors(batch, lateral_per_metre=0.5)[:, 0]  # [B, Tf, 2]
+    torch.testing.assert_close(out.trajectories[:, -1], want.to(out.trajectories.dtype), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="lane_lateral_rate"):
+        DecoderConfig(lane_lateral_rate=-1.0)

@@ -60,7 +60,9 @@ def test_the_recipe_is_real_yaml_s_model_on_the_nuscenes_horizons() -> None:
     ours = _flat(model_config_to_dict(model_config(config)))
     real = _flat(model_config_to_dict(model_config(load_config(ROOT / "configs" / "real.yaml", PROBE))))
     differ = {k for k in ours.keys() | real.keys() if ours.get(k) != real.get(k)}
-    assert differ == {"data_preset", "history_steps", "future_steps", "decoder.num_modes"}
+    # decoder.lane_lateral_rate came to real.yaml after this recipe's run (configs/real.yaml says when and why)
+    assert differ == {"data_preset", "history_steps", "future_steps", "decoder.num_modes", "decoder.lane_lateral_rate"}
+    assert ours["decoder.lane_lateral_rate"] is None
     assert (ours["data_preset"], ours["history_steps"], ours["future_steps"], ours["decoder.num_modes"]) == (
         "nuscenes",
         5,

@@ -75,19 +75,28 @@ LANE_CACHE = LruCache(32768)
 """Each sample's lane anchor paths by digest (:func:`lane_anchors`): about 3 KB an entry at 3 s (30 steps)."""
 
 
-def lane_anchors(batch: Batch, *, branches: int = LANE_BRANCHES) -> torch.Tensor:
+def lane_anchors(
+    batch: Batch, *, branches: int = LANE_BRANCHES, lateral_per_metre: float | None = None
+) -> torch.Tensor:
     """``[B, M, Tf, 2]`` the target's current speed along each branch of its current lane (no gradient).
 
     ``M = branches``; slots past a sample's branches repeat its first, and a sample without a matching lane has
     its straight constant-velocity extrapolation in every slot (:func:`~fim_predictor.baselines.lane_branch_paths`).
     A target's lane chains are followed only :data:`LANE_REACH_MARGIN` past the distance it drives in ``Tf`` steps
     (the lane-following baseline follows them 250 m), and each sample's paths are kept in :data:`LANE_CACHE`, so
-    later epochs look them up (the same values).
+    later epochs look them up (the same values). ``lateral_per_metre`` limits how fast the path closes on the lane
+    centre (``decoder.lane_lateral_rate``, see :func:`~fim_predictor.baselines.lane_branch_paths`).
     """
     from fim_predictor.baselines import lane_branch_paths
 
     with torch.no_grad():
-        paths, _ = lane_branch_paths(batch, max_branches=branches, reach_margin=LANE_REACH_MARGIN, cache=LANE_CACHE)
+        paths, _ = lane_branch_paths(
+            batch,
+            max_branches=branches,
+            reach_margin=LANE_REACH_MARGIN,
+            cache=LANE_CACHE,
+            lateral_per_metre=lateral_per_metre,
+        )
         return paths  # [B, M, Tf, 2]
 
 

@@ -254,6 +254,11 @@ class DecoderConfig:
             heading; :mod:`fim_predictor.model.lane_scores`). The mode nearest the lane-following path wins most
             often, which the score head did not learn from the mode features alone. Off in checkpoints made
             before it.
+        lane_lateral_rate: Metres the lane-following paths (the lane anchor, the ``"lane"`` fixed mode, the lane
+            scores) close on the lane centre per metre driven, at most
+            (:func:`~fim_predictor.baselines.lane_branch_paths`): a vehicle moves sideways only as it drives on, so a
+            stopped one, parked beside its lane, stays where it is. None (default, and checkpoints made before it):
+            the offset decays over 2 s whatever the speed.
         score_temperature: ``T`` of the probabilities, ``softmax(logits / T)``. Training leaves it at 1 (the
             classification loss reads the logits); ``fim calibrate`` (:mod:`fim_predictor.temperature`) fits it on
             held-out samples after training and writes it into the checkpoint.
@@ -293,6 +298,7 @@ class DecoderConfig:
     anchor: Anchor = "cv"
     lane_anchor: bool = False
     lane_scores: bool = False
+    lane_lateral_rate: float | None = None
     score_temperature: float = 1.0
     query_inputs: bool = True
     grt_query: bool = False
@@ -328,6 +334,8 @@ class DecoderConfig:
             raise ValueError(f"token_stride must be >= 1, got {self.token_stride}")
         if self.anchor not in ("none", "cv", "grt", "blend"):
             raise ValueError(f"anchor must be 'none', 'cv', 'grt' or 'blend', got {self.anchor!r}")
+        if self.lane_lateral_rate is not None and not self.lane_lateral_rate > 0:
+            raise ValueError(f"lane_lateral_rate must be > 0 or None, got {self.lane_lateral_rate}")
         if self.lane_anchor and self.anchor not in ("cv", "blend"):
             raise ValueError(f"lane_anchor needs anchor 'cv' or 'blend' (its straight part), got {self.anchor!r}")
 

@@ -227,8 +227,12 @@ class FiMModel(nn.Module):
         """
         if not self.config.decoder.lane_anchor:
             return cv_anchor(batch)[:, None]  # [B, 1, Tf, 2]
-        lanes = lane_anchors(batch) if lanes is None else lanes  # [B, M, Tf, 2]
+        lanes = self.lane_paths(batch) if lanes is None else lanes  # [B, M, Tf, 2]
         return lanes[:, :1] if grt is None else nearest_paths(lanes, grt)  # [B, 1 or L, Tf, 2]
+
+    def lane_paths(self, batch: Batch) -> torch.Tensor:
+        """``[B, M, Tf, 2]`` the target's lane-following paths (:func:`lane_anchors`, ``decoder.lane_lateral_rate``)."""
+        return lane_anchors(batch, lateral_per_metre=self.config.decoder.lane_lateral_rate)
 
     def fixed_candidate(self, batch: Batch, *, lanes: torch.Tensor | None = None) -> torch.Tensor | None:
         """``[B, 1, Tf, 2]`` the fixed candidate mode of ``decoder.fixed_mode`` (no gradient), or None."""
@@ -237,7 +241,7 @@ class FiMModel(nn.Module):
             return None
         if kind == "cv":
             return cv_anchor(batch)[:, None]  # [B, 1, Tf, 2]
-        return (lane_anchors(batch) if lanes is None else lanes)[:, :1]  # [B, 1, Tf, 2]
+        return (self.lane_paths(batch) if lanes is None else lanes)[:, :1]  # [B, 1, Tf, 2]
 
     def mode_lane_relation(
         self, batch: Batch, modes: torch.Tensor, *, lanes: torch.Tensor | None = None
@@ -249,7 +253,7 @@ class FiMModel(nn.Module):
         """
         if not self.config.decoder.lane_scores:
             return None
-        return lane_relation(modes, lane_anchors(batch) if lanes is None else lanes)  # [B, K, G]
+        return lane_relation(modes, self.lane_paths(batch) if lanes is None else lanes)  # [B, K, G]
 
     def grt_paths(self, batch: Batch, reasoning: Reasoning | None) -> torch.Tensor:
         """``[B, L, Tf, 2]`` each GRT driven from the target's current speed to its last cell (no gradient)."""
@@ -306,7 +310,7 @@ class FiMModel(nn.Module):
                 path = self.grt_paths(batch, reasoning)  # [B, L, Tf, 2]
             dec = cfg.decoder
             uses_lanes = dec.lane_anchor or dec.lane_scores or dec.fixed_mode == "lane"
-            lanes = lane_anchors(batch) if uses_lanes else None  # [B, M, Tf, 2], once
+            lanes = self.lane_paths(batch) if uses_lanes else None  # [B, M, Tf, 2], once
             anchor = self.anchors(batch, reasoning, path, lanes=lanes)  # [B, L or 1, Tf, 2] or None
             proposals = self.proposal_decoder(context, reasoning, anchor=anchor, path=path)  # [B, L, Tf, 2], [B, L, C]
         with record_function("fim/clustering"):
