@@ -80,10 +80,16 @@ _SUB_CONFIGS: dict[str, type] = {
 }
 
 _ASSETS = Path(__file__).resolve().parent / "assets"
-SHIPPED: dict[str, Path] = {"highway": _ASSETS / "fim_highway.pt", "real": _ASSETS / "fim_real.pt"}
+SHIPPED: dict[str, Path] = {
+    "highway": _ASSETS / "fim_highway.pt",
+    "real": _ASSETS / "fim_real.pt",
+    "nuscenes": _ASSETS / "fim_nuscenes.pt",
+}
 """The shipped checkpoints by name (``--checkpoint highway``, ``load_predictor("real")``): ``highway`` trained on
 highway-env scenes (``configs/highway_broad.yaml``), ``real`` fine-tuned from it on the pooled real 10 Hz datasets
-(``configs/real.yaml``, ``benchmarks/accuracy_real.py --pooled``). A name whose file the package lacks is refused."""
+(``configs/real.yaml``, ``benchmarks/accuracy_real.py --pooled``), ``nuscenes`` on nuScenes' 2 Hz windows (2 s of
+history, 6 s of future, 10 modes; ``configs/real_nuscenes.yaml``, ``benchmarks/real_nuscenes.py``). A name whose
+file the package lacks is refused."""
 _ASSET = SHIPPED["highway"]
 DEFAULT_CHECKPOINT: Path | None = _ASSET if _ASSET.is_file() else None
 """The shipped pretrained highway-env checkpoint (``SHIPPED["highway"]``), or None when the package carries none."""

@@ -82,7 +82,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--checkpoint",
         default="default",
-        help="checkpoint file, or a shipped one: 'default' (= 'highway'), 'highway', 'real'",
+        help="checkpoint file, or a shipped one: 'default' (= 'highway'), 'highway', 'real', 'nuscenes'",
     )
     p.add_argument("--data", required=True, help="dataset folder built by `fim data build` (holds index.json)")
     p.add_argument("--split", help="sub-folder of --data to evaluate (e.g. val); default: --data itself")

@@ -134,7 +134,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--checkpoint",
         default="default",
-        help="checkpoint file, or a shipped one: 'default' (= 'highway'), 'highway', 'real'",
+        help="checkpoint file, or a shipped one: 'default' (= 'highway'), 'highway', 'real', 'nuscenes'",
     )
     p.add_argument(
         "--map",

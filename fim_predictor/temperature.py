@@ -187,7 +187,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--checkpoint",
         required=True,
-        help="the checkpoint to calibrate (rewritten unless --out), or a shipped name (highway, real; with --out)",
+        help="the checkpoint to calibrate (rewritten unless --out), or a shipped name (with --out)",
     )
     p.add_argument("--data", required=True, help="dataset folder built by `fim data build` (holds index.json)")
     p.add_argument("--split", help="sub-folder of --data to fit on (e.g. val); default: --data itself")

@@ -9,7 +9,7 @@ from fim_predictor.inference import load_predictor, resolve_checkpoint
 
 
 def test_names_resolve_to_the_package_files() -> None:
-    assert set(ckpt.SHIPPED) == {"highway", "real"}
+    assert set(ckpt.SHIPPED) == {"highway", "real", "nuscenes"}
     assert resolve_checkpoint("highway") == ckpt.SHIPPED["highway"] == resolve_checkpoint(None)
     for name, path in ckpt.SHIPPED.items():
         if path.is_file():
@@ -25,7 +25,7 @@ def test_a_file_of_that_name_wins_and_unknown_names_list_the_shipped_ones(tmp_pa
     monkeypatch.chdir(tmp_path)
     (tmp_path / "real").write_bytes(b"x")
     assert resolve_checkpoint("real") == tmp_path.joinpath("real").relative_to(tmp_path)
-    with pytest.raises(FileNotFoundError, match="nor is it a shipped name: highway, real"):
+    with pytest.raises(FileNotFoundError, match="nor is it a shipped name: highway, nuscenes, real"):
         resolve_checkpoint("nope")
 
 
@@ -36,3 +36,13 @@ def test_the_real_file_is_small_and_loads() -> None:
     assert path.stat().st_size < 20e6
     loaded = ckpt.load_checkpoint(path)
     assert loaded.config.history_steps == ckpt.load_checkpoint(ckpt.SHIPPED["highway"]).config.history_steps
+
+
+def test_the_nuscenes_file_is_small_and_2_hz() -> None:
+    path = ckpt.SHIPPED["nuscenes"]
+    if not path.is_file():
+        pytest.skip("this installation ships no nuScenes checkpoint")
+    assert path.stat().st_size < 20e6
+    config = ckpt.load_checkpoint(path).config
+    assert (config.data_preset, config.history_steps, config.future_steps) == ("nuscenes", 5, 12)
+    assert config.decoder.num_modes == 10
