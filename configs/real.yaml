@@ -27,6 +27,7 @@
 # than 1 m, constant velocity 0.13 m). Rule: this recipe replaces the one without it (best pooled validation 1.623)
 # only if one of its runs validates lower than 1.623 on the same split; then choose_run picks among its runs and the
 # pick is calibrated and shipped as before. Otherwise the rate is removed again and fim_real.pt stays.
+# Result (20:27 UTC): fine-tuned seed 1 validated at 1.527, so the rate stays and that run shipped.
 out: runs/real
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
