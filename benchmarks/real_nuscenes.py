@@ -48,7 +48,7 @@ from benchmarks import accuracy_nuscenes as nus
 from benchmarks import accuracy_real as real
 from benchmarks import real_pooled as pooled
 from benchmarks._common import ROOT, command_line, load_average, model_predictor, shared_data_root, write_report
-from fim_predictor.checkpoint import SHIPPED, load_model
+from fim_predictor.checkpoint import load_model
 from fim_predictor.data.dataset import ShardDataset
 from fim_predictor.data.sources import SourceOptions, unit_scenes
 
@@ -295,22 +295,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 def make_parser() -> argparse.ArgumentParser:
     """The argument parser."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", type=Path, help="shared data folder (default: $FIM_SHARED_DATA or ../shared/data)")
-    p.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_real_nuscenes", help="output folder")
-    p.add_argument("--config", type=Path, default=CONFIG, help="the recipe (default configs/real_nuscenes.yaml)")
-    p.add_argument("--init-from", type=Path, default=SHIPPED["highway"], help="the pretrained file (fine-tuning)")
-    p.add_argument("--seeds", nargs="+", type=int, help="training seeds (default 0 1 2; --quick: 0)")
-    p.add_argument("--variants", nargs="+", choices=pooled.VARIANTS, default=list(pooled.VARIANTS))
-    p.add_argument("--scratch-lr", type=float, default=3e-3, help="peak learning rate from scratch (default 3e-3)")
-    p.add_argument("--epochs", type=int, help="epochs at most (default: the recipe's)")
-    p.add_argument("--max-steps", type=int, help="stop each run after this many steps")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    p.add_argument("--batch-size", type=int, default=32, help="evaluation batch size")
-    p.add_argument("--fresh", action="store_true", help="retrain runs even if a finished run of the config exists")
-    p.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE", help="config overrides")
-    p.add_argument("--ship", action="store_true", help="apply the ship rule: export the chosen run if it passes")
-    p.add_argument("--ship-to", type=Path, help="export there instead of fim_predictor/assets/fim_nuscenes.pt")
-    p.add_argument("--quick", action="store_true", help="smoke run: 2 windows per split, 2 steps, 1 seed")
+    pooled.add_run_options(
+        p,
+        out=ROOT / "runs" / "bench_real_nuscenes",
+        config=CONFIG,
+        ship="apply the ship rule: export the chosen run if it passes",
+        ship_to="export there instead of fim_predictor/assets/fim_nuscenes.pt",
+    )
     return p
 
 

@@ -66,7 +66,7 @@ from fim_env.sample import SampleConfig
 from fim_predictor.checkpoint import SHIPPED, load_model
 from fim_predictor.data.dataset import ShardDataset
 
-__all__ = ["DATASETS", "HISTORY", "PooledSplit", "choose_run", "main", "plan_dataset"]
+__all__ = ["DATASETS", "HISTORY", "PooledSplit", "add_run_options", "choose_run", "main", "plan_dataset"]
 
 CONFIG = ROOT / "configs" / "real.yaml"
 FUTURE = 30
@@ -460,13 +460,19 @@ def ship(run: dict[str, Any], val_dir: Path, out: Path, args: argparse.Namespace
     return record
 
 
-def make_parser() -> argparse.ArgumentParser:
-    """The argument parser."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_run_options(p: argparse.ArgumentParser, *, out: Path, config: Path, ship: str, ship_to: str) -> None:
+    """The options of a benchmark that trains, scores and ships runs (this one and ``real_nuscenes.py``).
+
+    Args:
+        p: The parser.
+        out: The default output folder.
+        config: The default recipe.
+        ship: Help of ``--ship``.
+        ship_to: Help of ``--ship-to``.
+    """
     p.add_argument("--data", type=Path, help="shared data folder (default: $FIM_SHARED_DATA or ../shared/data)")
-    p.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_real_pooled", help="output folder")
-    p.add_argument("--config", type=Path, default=CONFIG, help="the recipe (default configs/real.yaml)")
-    p.add_argument("--datasets", nargs="+", default=[",".join(DATASETS)], help="comma-separated (default: all)")
+    p.add_argument("--out", type=Path, default=out, help="output folder")
+    p.add_argument("--config", type=Path, default=config, help=f"the recipe (default {config.relative_to(ROOT)})")
     p.add_argument("--init-from", type=Path, default=SHIPPED["highway"], help="the pretrained file (fine-tuning)")
     p.add_argument("--seeds", nargs="+", type=int, help="training seeds (default 0 1 2; --quick: 0)")
     p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
@@ -477,9 +483,22 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=32, help="evaluation batch size")
     p.add_argument("--fresh", action="store_true", help="retrain runs even if a finished run of the config exists")
     p.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE", help="config overrides")
-    p.add_argument("--ship", action="store_true", help="export the run chosen on validation as fim_real.pt")
-    p.add_argument("--ship-to", type=Path, help="export there instead of fim_predictor/assets/fim_real.pt")
+    p.add_argument("--ship", action="store_true", help=ship)
+    p.add_argument("--ship-to", type=Path, help=ship_to)
     p.add_argument("--quick", action="store_true", help="smoke run: 2 windows per split, 2 steps, 1 seed")
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The argument parser."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_run_options(
+        p,
+        out=ROOT / "runs" / "bench_real_pooled",
+        config=CONFIG,
+        ship="export the run chosen on validation as fim_real.pt",
+        ship_to="export there instead of fim_predictor/assets/fim_real.pt",
+    )
+    p.add_argument("--datasets", nargs="+", default=[",".join(DATASETS)], help="comma-separated (default: all)")
     return p
 
 
