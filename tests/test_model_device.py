@@ -152,7 +152,7 @@ def test_an_injected_host_tensor_is_found(monkeypatch, where: str, name: str) ->
         import fim_predictor.model.fim as fim
 
         real_anchors = fim.lane_anchors
-        monkeypatch.setattr(fim, "lane_anchors", lambda batch: (inject(), real_anchors(batch))[1])
+        monkeypatch.setattr(fim, "lane_anchors", lambda batch, **kw: (inject(), real_anchors(batch, **kw))[1])
     else:  # inside the loss, as fim_predictor.losses code would run
         import fim_predictor.model.fim as fim
 
