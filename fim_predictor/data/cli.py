@@ -11,6 +11,7 @@ from functools import partial
 from pathlib import Path
 
 from fim_env.grid import GridSpec
+from fim_env.sample import SampleConfig
 from fim_predictor.data.builder import build_dataset
 from fim_predictor.data.presets import PRESETS, preset
 from fim_predictor.data.sources import SOURCES, SourceOptions, plan_units, unit_scenes
@@ -48,6 +49,14 @@ def default_preset(source: str, inputs: list[str]) -> str:
             return _DEFAULT_PRESET[source]
         return "nuscenes" if scene.source == "scenarionet/nuscenes" else "av2"
     return _DEFAULT_PRESET[source]
+
+
+def _checkpoint_samples(value: str) -> SampleConfig:
+    """The sample settings of a checkpoint file or shipped name: its preset's, with the model's steps and grid."""
+    from fim_predictor.checkpoint import load_checkpoint
+    from fim_predictor.inference import resolve_checkpoint
+
+    return load_checkpoint(resolve_checkpoint(value)).config.sample_config()
 
 
 def _positive_int(text: str) -> int:
@@ -98,6 +107,11 @@ def make_parser() -> argparse.ArgumentParser:
         "--preset",
         choices=sorted(PRESETS),
         help="sample settings (default: by source; ScenarioNet: by the dataset of its first scenario, nuscenes or av2)",
+    )
+    build.add_argument(
+        "--checkpoint",
+        help="take the sample settings a checkpoint expects (a path, or a shipped name: highway, real, nuscenes); "
+        "the step and grid options still override them",
     )
     build.add_argument("--targets", choices=("focal", "all"), default="focal")
     build.add_argument("--env-ids", nargs="*", default=list(SourceOptions.env_ids), help="highway-env ids (highway)")
@@ -155,15 +169,25 @@ def main(argv: list[str] | None = None) -> int:
         return _info(Path(args.root))
     if args.command == "minari":
         return _minari(args)
-    if args.preset is None:
-        args.preset = default_preset(args.source, list(args.input))
-        if args.source == "scenarionet":
-            print(
-                f"scenarionet: sample settings of preset {args.preset!r} (by the first scenario's dataset; "
-                "--preset sets another)",
-                file=sys.stderr,
-            )
-    config = preset(args.preset)
+    if args.checkpoint is not None:
+        if args.preset is not None:
+            print("error: --checkpoint and --preset both set the sample settings; give one", file=sys.stderr)
+            return 2
+        try:
+            config = _checkpoint_samples(args.checkpoint)
+        except (OSError, ValueError) as error:  # FileNotFoundError, CheckpointError
+            print(f"error: --checkpoint {args.checkpoint}: {error}", file=sys.stderr)
+            return 2
+    else:
+        if args.preset is None:
+            args.preset = default_preset(args.source, list(args.input))
+            if args.source == "scenarionet":
+                print(
+                    f"scenarionet: sample settings of preset {args.preset!r} (by the first scenario's dataset; "
+                    "--preset sets another)",
+                    file=sys.stderr,
+                )
+        config = preset(args.preset)
     overrides = {
         key: getattr(args, key)
         for key in ("history_steps", "future_steps", "long_future_steps", "demo_future_steps", "plan_horizon")

@@ -26,7 +26,10 @@ if TYPE_CHECKING:
 
 __all__ = ["Requirement", "check_compatible", "mismatches", "requirements"]
 
-HINT = "build the data with the model's FiMConfig.sample_config() or use a checkpoint trained on this data"
+HINT = (
+    "build the data with the model's settings (`fim data build --checkpoint CKPT ...`, FiMConfig.sample_config()) or "
+    "use a checkpoint trained on this data"
+)
 
 
 @dataclass(frozen=True)
