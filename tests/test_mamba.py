@@ -35,8 +35,11 @@ def scan_inputs(Bn, L, ED, N, dtype=torch.float64, seed=0, requires_grad=True):
 # ---------------------------------------------------------------------------------------------------------------
 # selective scan
 # ---------------------------------------------------------------------------------------------------------------
+FLOAT64_METHODS = tuple(m for m in SCAN_METHODS if m != "native")  # the C scan takes float32 only
+
+
 def test_scan_methods_documented():
-    assert SCAN_METHODS == ("chunked", "sequential")
+    assert SCAN_METHODS == ("auto", "native", "chunked", "sequential")
 
 
 def test_reference_matches_closed_form_single_channel():
@@ -53,7 +56,7 @@ def test_reference_matches_closed_form_single_channel():
         h = a * h + delta[0, t, 0] * B[0, t, 0] * x[0, t, 0]
         expect.append(C[0, t, 0] * h + D[0] * x[0, t, 0])
     expect = torch.stack(expect).view(1, 3, 1)
-    for method in SCAN_METHODS:
+    for method in FLOAT64_METHODS:
         torch.testing.assert_close(selective_scan(x, delta, A, B, C, D, method=method), expect)
 
 
@@ -80,7 +83,7 @@ def test_chunked_matches_reference_float32_realistic_sizes():
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("method", SCAN_METHODS)
+@pytest.mark.parametrize("method", FLOAT64_METHODS)
 def test_gradcheck_float64(method):
     ins = scan_inputs(3, 5, 3, 2, dtype=torch.float64, seed=1)
     assert torch.autograd.gradcheck(lambda *a: selective_scan(*a, method=method, chunk_size=2), ins)
@@ -120,7 +123,7 @@ def test_scan_edge_cases_and_errors():
 # ---------------------------------------------------------------------------------------------------------------
 def test_config_derived_fields():
     cfg = MambaConfig(d_model=40)
-    assert cfg.d_inner == 80 and cfg.dt_rank == 3 and cfg.n_layers == 4 and cfg.scan == "chunked"
+    assert cfg.d_inner == 80 and cfg.dt_rank == 3 and cfg.n_layers == 4 and cfg.scan == "auto"
     assert MambaConfig(d_model=16, dt_rank=5).dt_rank == 5
 
 
@@ -163,7 +166,7 @@ def test_chunked_model_matches_sequential_model(bidirectional):
     fast = Mamba(MambaConfig(d_model=16, n_layers=2, d_state=4, bidirectional=bidirectional)).double()
     slow = copy.deepcopy(fast)
     slow.config.scan = "sequential"  # the config object is shared by the copied layers
-    assert fast.config.scan == "chunked"
+    assert fast.config.scan == "auto"  # float64: the chunked scan
     x = torch.randn(3, 9, 16, dtype=torch.float64)
     y_fast, y_slow = fast(x), slow(x)
     torch.testing.assert_close(y_fast, y_slow, rtol=1e-12, atol=1e-12)

@@ -55,8 +55,9 @@ class MambaConfig:
         dt_init_floor: Floor of the initial step size.
         bias: Bias in in_proj and out_proj.
         conv_bias: Bias in the depthwise convolution.
-        scan: Selective scan implementation: ``"chunked"`` (fast, hand-written backward) or ``"sequential"``
-            (the step-by-step reference differentiated by autograd); see ``selective_scan``.
+        scan: Selective scan implementation: ``"auto"`` (the compiled C scan where it loads, else
+            ``"chunked"``), ``"native"``, ``"chunked"`` (PyTorch, hand-written backward) or ``"sequential"`` (the
+            step-by-step reference differentiated by autograd); see ``selective_scan``.
         rms_norm_eps: Epsilon of the RMS norms.
         d_inner: Derived, ``expand_factor * d_model``.
     """
@@ -73,7 +74,7 @@ class MambaConfig:
     dt_init_floor: float = 1e-4
     bias: bool = False
     conv_bias: bool = True
-    scan: str = "chunked"
+    scan: str = "auto"
     rms_norm_eps: float = 1e-5
     d_inner: int = field(init=False)
 

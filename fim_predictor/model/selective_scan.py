@@ -5,8 +5,11 @@ The recurrence, per sequence ``b``, channel ``e`` (of ``ED``) and state ``n`` (o
     h_t = exp(delta_t * A) * h_{t-1} + delta_t * B_t * x_t        h_{-1} = 0
     y_t = sum_n C_t[n] * h_t[:, n] + D * x_t
 
-Two implementations, selected by ``method``:
+Three implementations, selected by ``method`` (the default ``"auto"`` takes the first that applies):
 
+- ``"native"``: :mod:`fim_predictor.model.native_scan`, one fused C loop per sequence (compiled on first use with
+  the system C compiler; float32 on the CPU only). About 2x the chunked scan forward + backward at the mode
+  decoder's shapes on one AVX-512 core. ``"auto"`` uses it wherever it applies and falls back to ``"chunked"``.
 - ``"sequential"``: :func:`selective_scan_reference`, the plain step-by-step loop differentiated by autograd.
   Simple and obviously right; slow (autograd records a graph node per step and keeps every state).
 - ``"chunked"`` (default): :class:`_ChunkedSelectiveScan`, a custom ``autograd.Function``. The batch is cut into
@@ -34,7 +37,9 @@ import math
 import torch
 from torch.autograd.function import once_differentiable
 
-SCAN_METHODS: tuple[str, ...] = ("chunked", "sequential")
+from fim_predictor.model import native_scan
+
+SCAN_METHODS: tuple[str, ...] = ("auto", "native", "chunked", "sequential")
 
 # target number of elements of one chunk's (b, L, ED, N) work buffer on CPU (2M float32 = 8 MiB)
 _CPU_CHUNK_ELEMENTS = 1 << 21
@@ -219,7 +224,7 @@ def selective_scan(
     C: torch.Tensor,
     D: torch.Tensor,
     *,
-    method: str = "chunked",
+    method: str = "auto",
     chunk_size: int | None = None,
 ) -> torch.Tensor:
     """Selective scan ``y_t = C_t . h_t + D x_t``, ``h_t = exp(delta_t A) h_{t-1} + delta_t B_t x_t``, ``h_{-1} = 0``.
@@ -234,8 +239,10 @@ def selective_scan(
         B: Input projection per step, (B, L, N).
         C: Output projection per step, (B, L, N).
         D: Skip connection per channel, (ED,).
-        method: ``"chunked"`` (fast: fused loop over time with a hand-written backward, chunks of sequences
-            recomputed in the backward) or ``"sequential"`` (:func:`selective_scan_reference`).
+        method: ``"auto"`` (``"native"`` for float32 CPU inputs where the C scan loaded, else ``"chunked"``),
+            ``"native"`` (the fused C loop of :mod:`~fim_predictor.model.native_scan`), ``"chunked"`` (fused
+            PyTorch loop over time with a hand-written backward, chunks of sequences recomputed in the backward)
+            or ``"sequential"`` (:func:`selective_scan_reference`).
         chunk_size: Sequences per chunk for ``"chunked"``; default about 2M elements of ``(b, L, ED, N)``
             buffer on CPU, the whole batch on other devices.
 
@@ -244,6 +251,7 @@ def selective_scan(
 
     Raises:
         ValueError: On an unknown method, a chunk size < 1, or inconsistent shapes.
+        RuntimeError: For ``"native"`` on inputs it cannot take (not float32 on the CPU) or without the library.
     """
     if method not in SCAN_METHODS:
         raise ValueError(f"unknown selective scan method {method!r}; choose one of {SCAN_METHODS}")
@@ -252,6 +260,17 @@ def selective_scan(
     delta, A, B, C, D = (t.to(dtype) for t in (delta, A, B, C, D))
     if method == "sequential":
         return selective_scan_reference(x, delta, A, B, C, D)
+    if method in ("auto", "native") and x.shape[0] and x.shape[1]:
+        tensors = (x, delta, A, B, C, D)
+        if native_scan.supports(*tensors):
+            return native_scan.NativeSelectiveScan.apply(*(t.contiguous() for t in tensors))
+        if method == "auto" and x.device.type == "cpu" and dtype in (torch.bfloat16, torch.float16):
+            if native_scan.available():  # under autocast: the scan in float32, as the chunked scan's buffers
+                y = native_scan.NativeSelectiveScan.apply(*(t.float().contiguous() for t in tensors))
+                return y.to(dtype)  # y: (B, L, ED)
+        if method == "native":
+            why = native_scan.unavailable_reason() or f"needs float32 CPU tensors, got {x.dtype} on {x.device}"
+            raise RuntimeError(f"selective_scan(method='native'): {why}")
     if chunk_size is None:
         chunk_size = _default_chunk(x, A.shape[1])
     elif chunk_size < 1:
