@@ -11,6 +11,7 @@ there). A run is one ``(corpus, variant, seed)``: the full model's runs are shar
     .venv/bin/python benchmarks/study.py --next --count 0        # ... until the plan is complete
     .venv/bin/python benchmarks/study.py --status                # what has landed, what runs, what is missing
     .venv/bin/python benchmarks/study.py --tables                # the tables in RESULTS.md from what has landed
+    .venv/bin/python benchmarks/study.py --backfill-curves       # validation curves into ledger files without them
 
 ``--next`` takes the plan's runs in order (table by table, seed-major inside a table, so a table fills at 1, 2 and
 then 3 seeds), first any run that was started and not finished (its ``last.pt`` is resumed), and skips the runs
@@ -341,6 +342,38 @@ def train_config(plan: Plan, job: Job) -> dict[str, Any]:
     return load_config(plan.config, overrides)
 
 
+def val_curve(folder: Path, batch_size: int, metric: str = METRICS[0]) -> list[list[float]]:
+    """``[[samples seen, metric], ...]`` of every validation of a run (its ``val_log.csv``); [] without one.
+
+    A resumed run may have validated a step twice (once before a stop, once after); the last line of a step wins.
+    """
+    import csv
+
+    path = folder / "val_log.csv"
+    if not path.is_file():
+        return []
+    by_step: dict[int, float] = {}
+    with open(path, newline="") as handle:
+        for row in csv.DictReader(handle):
+            if row.get(metric) not in (None, ""):
+                by_step[int(row["step"])] = float(row[metric])
+    return [[step * batch_size, value] for step, value in sorted(by_step.items())]
+
+
+def backfill_curves(plan: Plan) -> list[Job]:
+    """Add ``val_curve`` to landed records written before it existed, from their run folders; returns those jobs."""
+    done = []
+    for job, record in landed(plan).items():
+        if record.get("val_curve"):
+            continue
+        config = train_config(plan, job)
+        curve = val_curve(run_dir(plan, job), int(config["train"]["batch_size"]))
+        if curve:
+            _write_json(result_path(plan, job), record | {"val_curve": curve})
+            done.append(job)
+    return done
+
+
 def run_job(plan: Plan, job: Job, *, test_limit: int | None = None) -> dict[str, Any]:
     """Train one run (resuming its ``last.pt``), score its ``best.pt`` on the test split, write its ledger file.
 
@@ -376,6 +409,7 @@ def run_job(plan: Plan, job: Job, *, test_limit: int | None = None) -> dict[str,
         "samples_seen": int(result.step) * int(config["train"]["batch_size"]),
         "steps": int(result.step),
         "val_best": result.best,
+        "val_curve": val_curve(run_dir(plan, job), int(config["train"]["batch_size"])),
         "train_minutes_this_session": train_minutes,
         "train_minutes": float(elapsed) / 60.0 if elapsed else train_minutes,
         "test_minutes": (time.perf_counter() - start) / 60.0,
@@ -497,6 +531,7 @@ def tables_markdown(
                 m = groups["all"]
                 lines.append(f"| {name} | " + " | ".join(f"{m[k]:.3f}" for k in METRICS) + " | - | - |")
         lines.append("")
+    lines += curves_markdown(plan, records)
     lines += [
         "### The paper's claims",
         "",
@@ -507,6 +542,44 @@ def tables_markdown(
         verdict, numbers = check_claim(plan, claim, records)
         lines.append(f"| {claim.table} | {claim.text} | {verdict} | {claim.metric}: {numbers} |")
     return "\n".join(lines) + "\n"
+
+
+def curves_markdown(plan: Plan, records: dict[Job, dict[str, Any]]) -> list[str]:
+    """Each row's validation curve (mean over its landed seeds at each validation), to read a claim against: a row
+    still falling steeply at the end of the budget is limited by the budget, one flat for its last third is not."""
+    lines: list[str] = []
+    for table in plan.tables:
+        rows = []
+        for label, variant in table.rows:
+            curves = [r["val_curve"] for r in _row_records(plan, records, table.corpus, variant) if r.get("val_curve")]
+            if curves:
+                rows.append((label, variant, curves))
+        if not rows:
+            continue
+        samples = sorted({int(k) for _, _, curves in rows for c in curves for k, _ in c})
+        if not lines:
+            lines += [
+                "### Validation during training",
+                "",
+                f"Validation {METRICS[0]} (the corpus's val split, EMA weights) at each validation, mean over the "
+                "row's landed seeds (their count in brackets); a row still falling steeply at the end is limited "
+                "by the budget.",
+                "",
+            ]
+        head = " | ".join(f"{k / 1000:.0f}k" if k >= 1000 else str(k) for k in samples)  # samples seen
+        lines += [f"{table.title}:", "", f"| row | {head} |", "|---|" + "---:|" * len(samples)]
+        for label, variant, curves in rows:
+            values = []
+            for k in samples:
+                at = [v for c in curves for kk, v in c if int(kk) == k]
+                if not at:
+                    values.append("-")
+                    continue
+                seeds = f" ({len(at)})" if len(at) != len(curves) else ""  # fewer seeds validated here
+                values.append(f"{sum(at) / len(at):.3f}{seeds}")
+            lines.append(f"| {label} (`{variant}`), {len(curves)} seed(s) | " + " | ".join(values) + " |")
+        lines.append("")
+    return lines
 
 
 def write_tables(plan: Plan, path: Path = RESULTS) -> str:
@@ -600,6 +673,9 @@ def make_parser() -> argparse.ArgumentParser:
     what.add_argument("--next", action="store_true", help="run the next missing runs of the plan")
     what.add_argument("--status", action="store_true", help="what has landed, runs, was started, is missing")
     what.add_argument("--tables", action="store_true", help="write the tables into benchmarks/RESULTS.md")
+    what.add_argument(
+        "--backfill-curves", action="store_true", help="add validation curves to ledger files written without them"
+    )
     what.add_argument("--one", nargs=3, metavar=("CORPUS", "VARIANT", "SEED"), help=argparse.SUPPRESS)
     p.add_argument("--plan", help="a plan YAML of one's own (see load_plan); default: the paper's, PLAN")
     p.add_argument("--count", type=int, default=1, help="--next: how many runs (0: until the plan is complete)")
@@ -636,6 +712,9 @@ def main(argv: list[str] | None = None) -> int:
         finished = run_next(plan, count=args.count, parallel=args.parallel, commit=not args.no_commit,
                             test_limit=args.test_limit)  # fmt: skip
         print(f"study: {len(finished)} run(s) landed; {len(status(plan)['missing'])} missing")
+    elif args.backfill_curves:
+        for job in backfill_curves(plan):
+            print(f"study: added the validation curve to {result_path(plan, job)}")
     elif args.status:
         for state, items in status(plan).items():
             print(f"{state} ({len(items)}): " + (", ".join(j.name for j in items) or "-"))

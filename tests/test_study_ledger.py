@@ -188,9 +188,35 @@ def test_next_trains_scores_and_writes_the_ledger(tmp_path: Path) -> None:
     data = json.loads(study.result_path(plan, first).read_text())
     assert data["variant"] == "vanilla" and data["seed"] == 0 and data["samples_seen"] == 8 and data["steps"] == 2
     assert data["test"]["all"]["count"] == 2 and data["machine"] and data["budget"] == "8 samples"
+    assert isinstance(data["val_curve"], list)
     assert (plan.ledger / "tiny" / "baselines.json").is_file()
     assert not (study.run_dir(plan, first) / "LOCK").exists()
     assert study.next_jobs(plan, 1) == [study.jobs(plan)[1]]
     text = study.write_tables(plan, tmp_path / "R.md")
     assert "| Vanilla (`vanilla`) | " in text and "| QIRL (`full`) | missing |" in text
     assert "| constant velocity | " in text  # the corpus's baselines beside the rows
+
+
+def test_validation_curves_read_rendered_and_backfilled(tmp_path: Path) -> None:
+    plan = study.load_plan(tiny_plan(tmp_path, seeds=(0, 1)))
+    job = study.Job
+    header = "step,epoch,brier-minFDE_6,minFDE_6\n"
+    for seed, rows in enumerate([["1,0,2.0,1.5", "2,0,1.5,1.2", "2,0,1.4,1.1"], ["1,0,2.2,1.6", "2,0,1.6,1.3"]]):
+        land(plan, job("tiny", "full", seed), 1.0 + seed)
+        folder = study.run_dir(plan, job("tiny", "full", seed))
+        folder.mkdir(parents=True)
+        (folder / "val_log.csv").write_text(header + "\n".join(rows) + "\n")
+    land(plan, job("tiny", "vanilla", 0), 2.0)  # no run folder: nothing to backfill
+    # batch 4 in the tiny plan; a step validated twice (a resumed run) keeps its last line
+    assert study.val_curve(study.run_dir(plan, job("tiny", "full", 0)), 4) == [[4, 2.0], [8, 1.4]]
+    assert study.val_curve(tmp_path / "nowhere", 4) == []
+    assert study.backfill_curves(plan) == [job("tiny", "full", 0), job("tiny", "full", 1)]
+    assert study.backfill_curves(plan) == []  # done once
+    records = study.landed(plan)
+    assert records[job("tiny", "full", 1)]["val_curve"] == [[4, 2.2], [8, 1.6]]
+    assert records[job("tiny", "full", 1)]["test"]["all"]["brier-minFDE_6"] == 2.0  # the rest of the record kept
+    text = study.tables_markdown(plan, records)
+    assert "### Validation during training" in text
+    assert "| row | 4 | 8 |" in text  # samples seen (in thousands from 1k on)
+    assert "| QIRL (`full`), 2 seed(s) | 2.100 | 1.500 |" in text
+    assert "Vanilla (`vanilla`), " not in text  # a row without curves is left out
