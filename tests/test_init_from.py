@@ -160,3 +160,40 @@ def test_init_from_a_shipped_name(shards, tmp_path) -> None:
     result = train(config)
     assert result.init_from is not None and result.init_from["path"] == str(SHIPPED["highway"])
     assert f"init_from: {SHIPPED['highway']}" in (tmp_path / "named" / "config.yaml").read_text()
+
+
+def test_optimizer_groups_of_fresh_parameters() -> None:
+    from fim_predictor.training.trainer import _optimizer
+
+    model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 2))
+    optim = {"lr": 1e-3, "weight_decay": 0.1, "betas": [0.9, 0.999]}
+    plain = _optimizer(model, optim, fresh=["1.weight", "1.bias"])  # default scale 1: the two usual groups
+    assert [len(g["params"]) for g in plain.param_groups] == [2, 2]
+    scaled = _optimizer(model, optim | {"new_param_lr_scale": 10.0}, fresh=["1.weight", "1.bias"])
+    groups = scaled.param_groups
+    assert [len(g["params"]) for g in groups] == [1, 1, 1, 1]
+    assert [g["lr"] for g in groups] == pytest.approx([1e-3, 1e-3, 1e-2, 1e-2])
+    assert [g["weight_decay"] for g in groups] == [0.1, 0.0, 0.1, 0.0]  # matrices decay, vectors do not
+    assert groups[2]["params"][0] is model[1].weight and groups[3]["params"][0] is model[1].bias
+    assert len(_optimizer(model, optim | {"new_param_lr_scale": 10.0}).param_groups) == 2  # nothing fresh
+
+
+def test_new_param_lr_scale_in_a_warm_started_run_and_its_resume(shards, tmp_path, capsys) -> None:
+    root, model = shards
+    source_cfg = model_config(load_config(None, [f"model={json.dumps(model | {'future_steps': 6})}"]))
+    _save(tmp_path / "src.pt", source_cfg, seed=3)
+    out = tmp_path / "run"
+    sets = [f"train.init_from={json.dumps(str(tmp_path / 'src.pt'))}", "optim.lr=1e-3", "optim.new_param_lr_scale=8"]
+    train(load_config(_yaml(root, model, out), sets))
+    assert "optim.new_param_lr_scale=8.0: lr x 8.0 for" in capsys.readouterr().err
+    ck = load_checkpoint(out / "last.pt")
+    fresh = ck.data_state["fresh_params"]
+    assert "proposal_decoder.head.3.weight" in fresh and "proposal_decoder.head.0.weight" not in fresh
+    lrs = [g["lr"] for g in ck.optimizer_state["param_groups"]]
+    assert lrs == pytest.approx([1e-3, 1e-3, 8e-3, 8e-3])
+    # a resume keeps the four groups (init_from is not read again) and continues
+    result = train(load_config(_yaml(root, model, out), [*sets, "train.max_steps=2"]), resume="auto")
+    assert result.step == 2
+    again = load_checkpoint(out / "last.pt")
+    assert again.data_state["fresh_params"] == fresh
+    assert [g["lr"] for g in again.optimizer_state["param_groups"]] == pytest.approx(lrs)

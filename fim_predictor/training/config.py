@@ -69,6 +69,7 @@ DEFAULTS: dict[str, Any] = {
         "piecewise_factors": [0.1, 1.0, 1.0, 0.1],  # ... and the lr factor at each knot, linear in between
         "grad_clip": 5.0,  # max global grad norm; 0 = off
         "ema_decay": 0.0,  # validate and ship a moving average of the weights (training/ema.py); 0 = off
+        "new_param_lr_scale": 1.0,  # warm starts: lr multiple of the tensors train.init_from left at initialisation
     },
     "train": {
         "epochs": 10,
@@ -147,6 +148,7 @@ _RANGES: dict[str, _Range] = {
     "optim.piecewise_factors": _Range(0),
     "optim.grad_clip": _Range(0),
     "optim.ema_decay": _Range(0, 1, open_high=True),  # 0 = off
+    "optim.new_param_lr_scale": _Range(0, open_low=True),
     "train.epochs": _Range(0),
     "train.max_steps": _Range(1),
     "train.batch_size": _Range(1),

@@ -41,6 +41,7 @@ import math
 import sys
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -150,10 +151,26 @@ def parameter_hash(model: nn.Module) -> str:
     return digest.hexdigest()
 
 
-def _optimizer(model: nn.Module, optim: dict[str, Any]) -> torch.optim.AdamW:
-    decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
-    plain = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
-    groups = [{"params": decay, "weight_decay": optim["weight_decay"]}, {"params": plain, "weight_decay": 0.0}]
+def _optimizer(model: nn.Module, optim: dict[str, Any], fresh: Sequence[str] = ()) -> torch.optim.AdamW:
+    """AdamW with weight decay on matrices only; ``fresh`` parameters (by name) get ``optim.new_param_lr_scale``.
+
+    Two groups (decayed, plain) without fresh parameters or at scale 1, four otherwise (the fresh ones last), so a
+    run's group layout, kept in its checkpoints, is the same on every resume.
+    """
+    scale = float(optim.get("new_param_lr_scale", 1.0))
+    fresh_set = set(fresh) if scale != 1.0 else set()
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    groups = []
+    for is_fresh, lr in ((False, optim["lr"]), (True, optim["lr"] * scale)):
+        chosen = [(n, p) for n, p in named if (n in fresh_set) == is_fresh]
+        if is_fresh and not chosen:
+            continue
+        decay = [p for _, p in chosen if p.ndim >= 2]
+        plain = [p for _, p in chosen if p.ndim < 2]
+        groups += [
+            {"params": decay, "weight_decay": optim["weight_decay"], "lr": lr},
+            {"params": plain, "weight_decay": 0.0, "lr": lr},
+        ]
     # fused: one kernel over all ~365 tensors, about 4x faster than foreach's multi-tensor ops on CPU (19 -> 5 ms per
     # step for the highway model, benchmarks/RESULTS.md); foreach where torch has no fused kernel for the device
     fused = all(p.device.type in ("cpu", "cuda") for p in decay + plain)
@@ -243,14 +260,24 @@ class _Run:
         torch.manual_seed(t["seed"])
         self.model = FiMModel(self.model_config).to(self.device)
         self.init_report: InitReport | None = None
+        # the parameters a warm start left at initialisation (optim.new_param_lr_scale); kept in every checkpoint
+        self.fresh: list[str] = []
         if t["init_from"] and self.checkpoint is None:
             self.init_report = init_from_checkpoint(self.model, t["init_from"])
+            left = set(self.init_report.missing) | set(self.init_report.shape_mismatch)
+            self.fresh = [n for n, _ in self.model.named_parameters() if n in left]
             if info.is_main:
                 print(self.init_report.summary(), file=sys.stderr)
                 _write_text(self.out / "init_from.json", json.dumps(self.init_report.as_dict(), indent=1))
         elif t["init_from"] and info.is_main:
             print(f"train.init_from={t['init_from']} ignored: resuming from {self.resume_path}", file=sys.stderr)
-        self.optimizer = _optimizer(self.model, cfg["optim"])
+        if self.checkpoint is not None:
+            self.fresh = list((self.checkpoint.data_state or {}).get("fresh_params") or [])
+        if self.fresh and cfg["optim"]["new_param_lr_scale"] != 1.0 and info.is_main:
+            scale = cfg["optim"]["new_param_lr_scale"]
+            count = len(self.fresh)
+            print(f"optim.new_param_lr_scale={scale}: lr x {scale} for {count} fresh tensors", file=sys.stderr)
+        self.optimizer = _optimizer(self.model, cfg["optim"], self.fresh)
         decay = cfg["optim"]["ema_decay"]
         self.ema = WeightAverage(self.model, decay) if decay > 0 else None
         optim = cfg["optim"]
@@ -339,6 +366,7 @@ class _Run:
                 "skipped": self.skipped,
                 "elapsed": self.elapsed,
                 "planned_steps": self.total_steps if self.planned else None,
+                "fresh_params": list(self.fresh),
             },
             train_config=self.config,
             metrics=self.metrics or None,
