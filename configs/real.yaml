@@ -28,6 +28,15 @@
 # only if one of its runs validates lower than 1.623 on the same split; then choose_run picks among its runs and the
 # pick is calibrated and shipped as before. Otherwise the rate is removed again and fim_real.pt stays.
 # Result (20:27 UTC): fine-tuned seed 1 validated at 1.527, so the rate stays and that run shipped.
+#
+# optim.new_param_lr_scale: 10 (added 2026-12-24 23:27 UTC, written here before any score of it was read): the one
+# part a warm start from the highway file leaves at initialisation, the fixed mode's motion term (zero at the start),
+# trains at 10x the fine-tuning rate. Why: on the pooled validation split the shipped file gives the fixed lane mode
+# 0.34 of the probability, on average, for the 40 Waymo targets that stand still (under 0.05 m/s) and stay so, though
+# that mode ends 0.09 m from their truth; the brier penalty (1 - p)^2 is most of their error. Only fine-tuned runs
+# change (a run from scratch has no warm start). Rule: this recipe replaces the one without it (best pooled validation
+# 1.527) only if one of its fine-tuned runs validates lower than 1.527 on the same split; then choose_run picks among
+# its runs and the pick is calibrated and shipped as before. Otherwise the scale is removed again and fim_real.pt stays.
 out: runs/real
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
@@ -53,6 +62,7 @@ optim:
   min_lr_ratio: 0.05
   grad_clip: 5.0
   ema_decay: 0.9
+  new_param_lr_scale: 10.0
 train:
   epochs: 12
   patience: 3
