@@ -37,6 +37,7 @@
 # change (a run from scratch has no warm start). Rule: this recipe replaces the one without it (best pooled validation
 # 1.527) only if one of its fine-tuned runs validates lower than 1.527 on the same split; then choose_run picks among
 # its runs and the pick is calibrated and shipped as before. Otherwise the scale is removed again and fim_real.pt stays.
+# Result (22:44 UTC): the fine-tuned seeds validated at 1.532 / 1.478 / 1.450, so the scale stays and seed 2 shipped.
 out: runs/real
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
