@@ -171,3 +171,15 @@ def test_build_is_cached_and_reused(tmp_path):
     second = _run(code, FIM_CACHE_DIR=str(tmp_path))
     assert second.stdout.startswith("True")
     assert [p.stat().st_mtime_ns for p in tmp_path.glob("fim_scan_*.so")] == [stamp]  # not rebuilt
+
+
+def test_loading_the_library_leaves_denormals_alone(tmp_path):
+    # a library linked with -ffast-math by gcc < 13 sets flush-to-zero for the whole process when it loads
+    code = """
+        import torch
+        from fim_predictor.model import native_scan
+        assert native_scan.available()
+        print("denormal", (torch.tensor([1e-40]) * 1.0).item() > 0.0)
+    """
+    out = _run(code, FIM_CACHE_DIR=str(tmp_path))
+    assert "denormal True" in out.stdout, out.stderr

@@ -14,7 +14,8 @@ Sequences are split over OpenMP threads (``torch.get_num_threads()``); ``dA`` an
 and then over threads, so a result does not depend on the thread count beyond float rounding.
 
 Building: the source below is compiled once per machine with the system C compiler (``$CC`` or ``cc``,
-``-O3 -march=native -fopenmp``) into ``$FIM_CACHE_DIR`` (default ``~/.cache/fim``), keyed by a hash of the source,
+``-O3 -march=native -ffast-math -fopenmp``, then without OpenMP, then without ``-march=native`` where the compiler
+refuses them) into ``$FIM_CACHE_DIR`` (default ``~/.cache/fim``), keyed by a hash of the source,
 the flags and the CPU's model and flags, written then renamed so two processes never load half a file. Plain
 ctypes calls it on the tensors' data pointers: no torch headers, so the build takes about a second. Where there is
 no compiler, the build fails or ``FIM_NATIVE_SCAN=0`` is set, :func:`available` is False and
@@ -145,7 +146,7 @@ void fim_scan_backward(const float *x, const float *delta, const float *A, const
 }
 """
 
-_FLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC", "-shared", "-fopenmp")
+_FLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC", "-fopenmp")  # compile only: see _build on linking
 _LOCK = threading.Lock()
 _LIB: ctypes.CDLL | None = None
 _TRIED = False
@@ -178,11 +179,25 @@ def _build() -> ctypes.CDLL:
         with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
             src = Path(tmp) / "fim_scan.c"
             src.write_text(_SOURCE)
-            out = Path(tmp) / path.name
-            proc = subprocess.run(
-                [compiler, *_FLAGS, str(src), "-o", str(out), "-lm"], capture_output=True, text=True, timeout=120
-            )
-            if proc.returncode != 0:
+            out, obj = Path(tmp) / path.name, Path(tmp) / "fim_scan.o"
+            for drop in ((), ("-fopenmp",), ("-fopenmp", "-march=native")):  # e.g. Apple clang has no OpenMP
+                flags = [f for f in _FLAGS if f not in drop]
+                # linked without -ffast-math: gcc < 13 would add crtfastmath.o to the library, whose loading sets
+                # flush-to-zero for the whole process (every float op of torch and numpy after it)
+                link = ["-fopenmp"] if "-fopenmp" in flags else []
+                proc = subprocess.run(
+                    [compiler, *flags, "-c", str(src), "-o", str(obj)], capture_output=True, text=True, timeout=120
+                )
+                if proc.returncode == 0:
+                    proc = subprocess.run(
+                        [compiler, "-shared", *link, str(obj), "-o", str(out), "-lm"],
+                        capture_output=True,
+                        text=True,
+                        timeout=120,
+                    )
+                if proc.returncode == 0:
+                    break
+            else:
                 raise OSError(f"{compiler} failed on the native scan: {proc.stderr.strip()[-500:]}")
             os.replace(out, path)  # atomic: a concurrent loader sees no file or the whole file
     lib = ctypes.CDLL(str(path))
