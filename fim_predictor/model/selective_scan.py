@@ -12,16 +12,16 @@ Three implementations, selected by ``method`` (the default ``"auto"`` takes the 
   decoder's shapes on one AVX-512 core. ``"auto"`` uses it wherever it applies and falls back to ``"chunked"``.
 - ``"sequential"``: :func:`selective_scan_reference`, the plain step-by-step loop differentiated by autograd.
   Simple and obviously right; slow (autograd records a graph node per step and keeps every state).
-- ``"chunked"`` (default): :class:`_ChunkedSelectiveScan`, a custom ``autograd.Function``. The batch is cut into
-  chunks of sequences small enough that the chunk's ``(b, L, ED, N)`` work buffers stay in cache (about 2M
-  elements each, 8 sequences at L=62, ED=256, N=16); per chunk the forward builds ``exp(delta A)`` and
-  ``delta B x`` with vectorised ops, runs the time recurrence as one fused in-place ``addcmul_`` per step, and
-  contracts with ``C`` by a batched matmul. Only the inputs are saved: the backward recomputes a chunk's states
-  (checkpointing per chunk), runs the reverse-time adjoint recurrence ``g_t = C_t gy_t + exp(delta_{t+1} A)
-  g_{t+1}`` the same way, and forms every input gradient with batched matmuls. Three work buffers are
-  allocated once per call and reused across chunks (fresh multi-megabyte allocations page-fault on every
-  chunk). Memory: O(inputs) saved per layer instead of several ``(B, L, ED, N)`` tensors. On a non-CPU device
-  the whole batch is one chunk (large kernels, few launches).
+- ``"chunked"`` (``"auto"``'s fallback, and its choice off the CPU): :class:`_ChunkedSelectiveScan`, a custom
+  ``autograd.Function``. The batch is cut into chunks of sequences small enough that the chunk's ``(b, L, ED, N)``
+  work buffers stay in cache (about 2M elements each, 8 sequences at L=62, ED=256, N=16); per chunk the forward
+  builds ``exp(delta A)`` and ``delta B x`` with vectorised ops, runs the time recurrence as one fused in-place
+  ``addcmul_`` per step, and contracts with ``C`` by a batched matmul. Only the inputs are saved: the backward
+  recomputes a chunk's states (checkpointing per chunk), runs the reverse-time adjoint recurrence ``g_t = C_t gy_t +
+  exp(delta_{t+1} A) g_{t+1}`` the same way, and forms every input gradient with batched matmuls. Three work buffers
+  are allocated once per call and reused across chunks (fresh multi-megabyte allocations page-fault on every chunk).
+  Memory: O(inputs) saved per layer instead of several ``(B, L, ED, N)`` tensors. On a non-CPU device the whole
+  batch is one chunk (large kernels, few launches).
 
 Why not a parallel (Blelloch) or an SSD-style chunked-matmul scan: on CPU there is no idle parallel hardware to
 trade extra work for fewer sequential steps, and with a per-channel diagonal ``A`` the intra-chunk "attention"
