@@ -197,3 +197,7 @@ def test_new_param_lr_scale_in_a_warm_started_run_and_its_resume(shards, tmp_pat
     again = load_checkpoint(out / "last.pt")
     assert again.data_state["fresh_params"] == fresh
     assert [g["lr"] for g in again.optimizer_state["param_groups"]] == pytest.approx(lrs)
+    # another scale on resume would regroup the optimiser: refused with the option named
+    with pytest.raises(CheckpointError, match="new_param_lr_scale must stay"):
+        train(load_config(_yaml(root, model, out), [*sets[:-1], "optim.new_param_lr_scale=1", "train.max_steps=3"]),
+              resume="auto")  # fmt: skip

@@ -314,6 +314,12 @@ class _Run:
                 )
             self.ema.load_state_dict(ck.ema_state)
         if ck.optimizer_state is not None:
+            saved, now = len(ck.optimizer_state["param_groups"]), len(self.optimizer.param_groups)
+            if saved != now:  # optim.new_param_lr_scale splits the warm start's fresh tensors into groups of their own
+                raise CheckpointError(
+                    f"cannot resume {self.resume_path}: its optimiser has {saved} parameter groups, this config "
+                    f"makes {now} (optim.new_param_lr_scale must stay what the run started with)"
+                )
             self.optimizer.load_state_dict(ck.optimizer_state)
         if ck.scheduler_state is not None:
             self.scheduler.load_state_dict(ck.scheduler_state)
