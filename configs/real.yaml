@@ -29,7 +29,7 @@
 # pick is calibrated and shipped as before. Otherwise the rate is removed again and fim_real.pt stays.
 # Result (20:27 UTC): fine-tuned seed 1 validated at 1.527, so the rate stays and that run shipped.
 #
-# optim.new_param_lr_scale: 10 (added 2026-12-24 23:27 UTC, written here before any score of it was read): the one
+# optim.new_param_lr_scale: 10 (added 2026-12-24 22:27 UTC, written here before any score of it was read): the one
 # part a warm start from the highway file leaves at initialisation, the fixed mode's motion term (zero at the start),
 # trains at 10x the fine-tuning rate. Why: on the pooled validation split the shipped file gives the fixed lane mode
 # 0.34 of the probability, on average, for the 40 Waymo targets that stand still (under 0.05 m/s) and stay so, though
