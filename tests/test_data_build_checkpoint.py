@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
-
 from fim_predictor.checkpoint import SHIPPED, load_checkpoint
 from fim_predictor.data.cli import main as data_cli
 from fim_predictor.data.dataset import ShardDataset
@@ -12,8 +10,6 @@ from fim_predictor.model.contract import check_compatible
 
 
 def test_build_takes_the_checkpoint_s_settings(shared_data, tmp_path, capsys):
-    if not SHIPPED["nuscenes"].is_file():
-        pytest.skip("this installation ships no nuScenes checkpoint")
     scene = shared_data / "nuscenes_scenarionet" / "nuscenes_0"
     out = tmp_path / "nus"
     args = ["build", "--source", "scenarionet", "--input", str(scene), "--targets", "all", "--out", str(out)]
