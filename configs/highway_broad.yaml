@@ -35,6 +35,7 @@
 #   seeds 10-39) must not show the vehicles it drives leaving the road more often than with the file it replaces,
 #   on the same seeds, counted in vehicles (a tie passes); a candidate that fails ships not, and the next candidate
 #   by validation is tried.
+# benchmarks/ship_highway.py carries this rule out (order, calibration, gate, --ship).
 # Test splits (this corpus's test split, the 3 s benchmark's, the unseen types') are read for reporting only.
 out: runs/broad
 model:
