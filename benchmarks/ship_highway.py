@@ -231,13 +231,13 @@ def main(argv: list[str] | None = None) -> int:
     current_digest = weights_digest(args.current)
     current_runs = None
     for candidate in order:
-        folder = args.out / candidate.run.name
-        exported, fit = _calibrate_and_export(candidate, folder, args.threads)
-        tried: dict[str, Any] = {"run": str(candidate.run), "exported": str(exported), "calibration": fit}
+        tried: dict[str, Any] = {"run": str(candidate.run)}
         record["tried"].append(tried)
-        if weights_digest(exported) == current_digest:
+        if weights_digest(candidate.run / "best.pt") == current_digest:  # calibration leaves the weights alone
             tried["verdict"] = "the current file: it stays"
             break
+        exported, fit = _calibrate_and_export(candidate, args.out / candidate.run.name, args.threads)
+        tried |= {"exported": str(exported), "calibration": fit}
         if current_runs is None:
             current_runs = closed_loop_runs(args.current, args.out / "gate", closed_loop.main, gate_runs)
         verdict = gate(closed_loop_runs(exported, args.out / "gate", closed_loop.main, gate_runs), current_runs)
