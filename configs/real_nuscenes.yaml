@@ -16,6 +16,14 @@
 #   calibrate) and the file exported as fim_predictor/assets/fim_nuscenes.pt; otherwise nothing is exported.
 # The evaluation scenes are read for reporting only, never for choosing.
 #
+# Second recipe (written 2026-12-25 01:25 UTC, before any of its runs): the fine-tuned runs with
+# optim.new_param_lr_scale=10 (configs/real.yaml's fourth recipe: the tensors init_from leaves at initialisation, here
+# the proposal head and the step embeddings, train at 10x the rate), seeds 0, 1, 2, into runs/bench_real_nuscenes_lrscale:
+#   .venv/bin/python -m benchmarks.real_nuscenes --variants finetune --out runs/bench_real_nuscenes_lrscale \
+#       --set optim.new_param_lr_scale=10 --ship --ship-to runs/bench_real_nuscenes_lrscale/fim_nuscenes.pt
+# Its chosen run replaces the shipped fim_nuscenes.pt only if it validates lower than the shipped file's run did
+# (scratch seed 1, brier-minFDE_10 2.684 on the validation scene); then this file gets the option.
+#
 # benchmarks/real_nuscenes.py builds the shards, fills data.train / data.val / train.seed and runs it:
 #   .venv/bin/python -m benchmarks.real_nuscenes                  # scratch and fine-tuned, 3 seeds, scored
 #   .venv/bin/python -m benchmarks.real_nuscenes --ship           # and apply the ship rule above
