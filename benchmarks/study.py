@@ -162,7 +162,7 @@ PLAN = Plan(
     ),
     corpora={
         "broad": ROOT / "configs" / "bench_highway_broad.yaml",
-        "6s": ROOT / "configs" / "bench_highway_6s.yaml",
+        "6s": ROOT / "configs" / "bench_highway_grt.yaml",  # 12 s of future kept: GRT-S, M and L
     },
     claims=CLAIMS,
 )

@@ -74,6 +74,20 @@ def land(plan: study.Plan, job: study.Job, value: float, brier: float = 0.5) -> 
     path.write_text(json.dumps(record(job, value, brier)))
 
 
+def test_every_corpus_of_the_paper_plan_keeps_the_future_its_rows_need():
+    """Each row's GRT demonstration (1x / 1.5x / 2x the future) fits the samples its corpus keeps, and every horizon
+    the builder will make has the table's prediction horizon."""
+    from benchmarks.accuracy_highway import grt_sample_config, load_recipe
+
+    for table in study.PLAN.tables:
+        recipe = load_recipe(study.PLAN.corpora[table.corpus])
+        for _, variant in table.rows:
+            config = grt_sample_config(recipe, study.variant_horizon(variant))  # raises if the corpus is too short
+            assert config.future_steps == recipe.future_steps
+    grt = load_recipe(study.PLAN.corpora["6s"])
+    assert grt.future_steps == 60 and grt.sample.long_future_steps >= 2 * grt.future_steps
+
+
 def test_the_papers_plan() -> None:
     jobs = study.jobs(study.PLAN)
     assert len(jobs) == len(set(jobs)) == 45  # 18 broad variants + 3 GRT-6s variants, 3 seeds, `full` shared
