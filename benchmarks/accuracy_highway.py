@@ -61,7 +61,7 @@ from benchmarks._common import (
     model_predictor,
 )
 from fim_env.sample import SampleConfig
-from fim_predictor.data.builder import build_dataset
+from fim_predictor.data.builder import build_dataset, build_datasets
 from fim_predictor.data.dataset import Batch, ShardDataset
 from fim_predictor.data.labels import maneuver_labels
 from fim_predictor.data.presets import preset
@@ -227,6 +227,23 @@ def build_split(
         progress=progress,
     )
     return {**dataclasses.asdict(summary), "wall_seconds": time.perf_counter() - start}
+
+
+def build_split_horizons(
+    recipe: Recipe, split: str, horizons: Sequence[str], *, workers: int = 1, progress: bool = True
+) -> dict[str, dict[str, Any]]:
+    """Build (or resume) one split at several GRT horizons in one pass, each scene simulated once.
+
+    Returns:
+        Per horizon, what :func:`build_split` returns (the wall time is the pass's).
+    """
+    start = time.perf_counter()
+    targets = [(grt_sample_config(recipe, h), split_dir(recipe, split, h)) for h in horizons]
+    summaries = build_datasets(
+        recipe.options[split], targets, units_per_shard=recipe.units_per_shard, workers=workers, progress=progress
+    )
+    wall = time.perf_counter() - start
+    return {h: {**dataclasses.asdict(s), "wall_seconds": wall} for h, s in zip(horizons, summaries, strict=True)}
 
 
 def make_view(src: str | os.PathLike[str], dst: str | os.PathLike[str], max_samples: int | None) -> dict[str, Any]:

@@ -48,7 +48,7 @@ from benchmarks.accuracy_highway import (
     VARIANTS,
     Recipe,
     _write_json,
-    build_split,
+    build_split_horizons,
     evaluate_grouped,
     load_recipe,
     mean_std,
@@ -606,17 +606,17 @@ def write_tables(plan: Plan, path: Path = RESULTS) -> str:
 
 # ------------------------------------------------------------------------------------------------ commands
 def build(plan: Plan, workers: int) -> None:
-    """Build every split every table needs (GRT-M / L train and val where a table has them); resumable."""
+    """Build every split every table needs (GRT-M / L train and val where a table has them, in the same pass as
+    GRT-S); resumable."""
     needed: dict[str, set[str]] = {}
     for table in plan.tables:
         needed.setdefault(table.corpus, {"S"}).update(variant_horizon(v) for _, v in table.rows)
     for corpus, horizons in needed.items():
         recipe = _recipe(plan, corpus)
-        for horizon in sorted(horizons):
-            for split in SPLITS:
-                if horizon != "S" and split == "test":
-                    continue
-                summary = build_split(recipe, split, horizon=horizon, workers=workers, progress=True)
+        for split in SPLITS:  # every horizon of a split from one simulation of its scenes
+            wanted = ["S"] if split == "test" else sorted(horizons, key="SML".index)
+            summaries = build_split_horizons(recipe, split, wanted, workers=workers, progress=True)
+            for horizon, summary in summaries.items():
                 print(f"{corpus} {split} (GRT-{horizon}): {summary['samples']} samples", flush=True)
 
 

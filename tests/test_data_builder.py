@@ -297,3 +297,70 @@ def test_workers_end_with_a_killed_builder(tmp_path):
     done = sorted(p.name for p in (out / "shards").glob("shard_*.json"))
     time.sleep(1.0)
     assert sorted(p.name for p in (out / "shards").glob("shard_*.json")) == done  # nobody writes any more
+
+
+def _same_build(a: Path, b: Path) -> None:
+    """Two builds hold the same samples, shard records and index (timings aside)."""
+    left, right = _arrays(a), _arrays(b)
+    assert left.keys() == right.keys()
+    for key in left:
+        np.testing.assert_array_equal(left[key], right[key], err_msg=key)
+    for record in sorted((a / "shards").glob("*.json")):
+        assert record.read_text() == (b / "shards" / record.name).read_text()
+    assert json.loads((a / "index.json").read_text()) == json.loads((b / "index.json").read_text())
+
+
+@pytest.mark.parametrize("source", ["av2", "highway"])
+def test_one_pass_over_several_configs_equals_separate_builds(source, av2_inputs, tmp_path):
+    from fim_predictor.data.builder import build_datasets
+
+    if source == "av2":  # the real scene and three bad ones: the skips are counted for every output
+        options, workers = SourceOptions(source="av2", inputs=tuple(av2_inputs)), 1
+        base = preset("av2")
+    else:  # simulated episodes, built by two worker processes
+        pytest.importorskip("highway_env")
+        options = SourceOptions(
+            source="highway", env_ids=("merge-v0",), episodes=2, episode_seconds=10.0, seed=5,
+            highway={"*": {"future_seconds": 6.0}},
+        )  # fmt: skip
+        base, workers = replace(preset("highway"), long_future_steps=60, future_steps=30), 2
+    configs = [replace(base, demo_future_steps=base.future_steps), replace(base, demo_future_steps=60)]
+    outs = [tmp_path / "together_s", tmp_path / "together_l"]
+    pairs = list(zip(configs, outs, strict=True))
+    summaries = build_datasets(options, pairs, units_per_shard=2, workers=workers, progress=False)
+    for config, out, summary in zip(configs, outs, summaries, strict=True):
+        alone = tmp_path / f"alone_{out.name}"
+        expected = build_dataset(options, config, alone, units_per_shard=2, workers=1, progress=False)
+        _same_build(out, alone)
+        assert (summary.samples, summary.skipped, summary.out) == (expected.samples, expected.skipped, str(out))
+    assert summaries[0].samples > 0
+    shorter, longer = _arrays(outs[0]), _arrays(outs[1])
+    np.testing.assert_array_equal(shorter["future"], longer["future"])  # only the demonstration differs
+    if source == "highway":
+        assert (shorter["demo_length"] <= longer["demo_length"]).all()
+        assert (shorter["demo_length"] < longer["demo_length"]).any()
+
+
+def test_one_pass_build_resumes_an_output_that_lacks_shards_and_refuses_bad_targets(tmp_path):
+    pytest.importorskip("highway_env")
+    from fim_predictor.data.builder import build_datasets
+
+    options = SourceOptions(source="highway", env_ids=("merge-v0",), episodes=2, episode_seconds=8.0, seed=5)
+    base = replace(preset("highway"), long_future_steps=60, future_steps=30)
+    short, long = replace(base, demo_future_steps=30), replace(base, demo_future_steps=60)
+    first = build_dataset(options, short, tmp_path / "s", units_per_shard=1, progress=False)
+    assert first.built_now == 2
+    summaries = build_datasets(options, [(short, tmp_path / "s"), (long, tmp_path / "l")], units_per_shard=1,
+                               progress=False)  # fmt: skip
+    assert [s.built_now for s in summaries] == [2, 2]  # "l" lacked both shards
+    build_dataset(options, long, tmp_path / "l_alone", units_per_shard=1, progress=False)
+    _same_build(tmp_path / "l", tmp_path / "l_alone")
+    again = build_datasets(options, [(short, tmp_path / "s"), (long, tmp_path / "l")], units_per_shard=1,
+                           progress=False)  # fmt: skip
+    assert [s.built_now for s in again] == [0, 0] and [s.resumed for s in again] == [2, 2]
+    with pytest.raises(ValueError, match="named twice"):
+        build_datasets(options, [(short, tmp_path / "s"), (long, tmp_path / "s")], progress=False)
+    with pytest.raises(ValueError, match="no \\(config, out\\) pairs"):
+        build_datasets(options, [], progress=False)
+    with pytest.raises(ValueError, match="differs from this build"):
+        build_datasets(options, [(long, tmp_path / "s")], units_per_shard=1, progress=False)

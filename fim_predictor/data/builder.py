@@ -24,6 +24,7 @@ import os
 import threading
 import time
 from collections import Counter
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
@@ -118,58 +119,103 @@ def build_dataset(
         OSError: If ``out`` cannot be written (disk full, read-only); the message names the file.
         RuntimeError: If a worker process died (e.g. killed); rerunning resumes the build.
     """
+    return build_datasets(
+        options, [(config, out)], units_per_shard=units_per_shard, workers=workers, limit=limit, progress=progress
+    )[0]
+
+
+def build_datasets(
+    options: SourceOptions,
+    targets: Sequence[tuple[SampleConfig, str | os.PathLike[str]]],
+    *,
+    units_per_shard: int = 16,
+    workers: int = 1,
+    limit: int | None = None,
+    progress: bool = True,
+) -> list[BuildSummary]:
+    """Build (or resume) several datasets of the same units in one pass, one per ``(config, out)``.
+
+    Each scene is read or simulated once and cut into samples for every config, so datasets that differ only in
+    their sample settings (GRT-S / M / L demonstrations of one corpus) cost one simulation instead of several.
+    Each ``out`` ends up as :func:`build_dataset` with its config alone would leave it; a shard is built again
+    (for every output) when any output lacks it.
+
+    Raises:
+        ValueError: As :func:`build_dataset`, for any output; also for no targets or one folder named twice.
+        OSError: As :func:`build_dataset`.
+        RuntimeError: As :func:`build_dataset`.
+    """
     start = time.perf_counter()
     for name, value in (("units_per_shard", units_per_shard), ("workers", workers), ("limit", limit)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    out_dir = Path(out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"output folder {out_dir} is a file; expected a folder (new or holding a build)")
-    shard_dir = out_dir / "shards"
-    try:
-        shard_dir.mkdir(parents=True, exist_ok=True)
-        for stale in [*shard_dir.glob(".*.tmp"), *out_dir.glob(".*.tmp")]:  # left by a killed run
-            stale.unlink()
-    except OSError as error:
-        raise write_error(shard_dir, error) from error
+    if not targets:
+        raise ValueError("no (config, out) pairs to build")
+    out_dirs = [Path(out) for _, out in targets]
+    if len({d.resolve() for d in out_dirs}) < len(out_dirs):
+        raise ValueError(f"an output folder is named twice: {[str(d) for d in out_dirs]}")
+    for out_dir in out_dirs:
+        if out_dir.exists() and not out_dir.is_dir():
+            raise ValueError(f"output folder {out_dir} is a file; expected a folder (new or holding a build)")
+    shard_dirs = [out_dir / "shards" for out_dir in out_dirs]
+    for out_dir, shard_dir in zip(out_dirs, shard_dirs, strict=True):
+        try:
+            shard_dir.mkdir(parents=True, exist_ok=True)
+            for stale in [*shard_dir.glob(".*.tmp"), *out_dir.glob(".*.tmp")]:  # left by a killed run
+                stale.unlink()
+        except OSError as error:
+            raise write_error(shard_dir, error) from error
     units = plan_units(options)[:limit]
     if not units:
         raise ValueError(f"no input units found for source {options.source!r} in {list(options.inputs)}")
-    header = {
-        "format_version": FORMAT_VERSION,
-        "options": options.as_dict(),
-        "sample_config": sample_config_to_dict(config),
-        "units_per_shard": units_per_shard,
-        "units": len(units),
-    }
-    _check_resume(out_dir / "index.json", header)
+    headers = [
+        {
+            "format_version": FORMAT_VERSION,
+            "options": options.as_dict(),
+            "sample_config": sample_config_to_dict(config),
+            "units_per_shard": units_per_shard,
+            "units": len(units),
+        }
+        for config, _ in targets
+    ]
+    for out_dir, header in zip(out_dirs, headers, strict=True):
+        _check_resume(out_dir / "index.json", header)
     plans = [units[i : i + units_per_shard] for i in range(0, len(units), units_per_shard)]
     names = [f"shard_{k:05d}" for k in range(len(plans))]
-    records: dict[str, ShardRecord] = {}
-    for name in names:
-        record = _read_record(shard_dir / f"{name}.json")
-        if record is not None:
-            records[name] = record
-    todo = [(name, plan) for name, plan in zip(names, plans, strict=True) if name not in records]
-    resumed = len(records)
-    _write_index(out_dir, header, names, records, complete=False)
+    records: list[dict[str, ShardRecord]] = [{} for _ in targets]
+    for kept, shard_dir in zip(records, shard_dirs, strict=True):
+        for name in names:
+            record = _read_record(shard_dir / f"{name}.json")
+            if record is not None:
+                kept[name] = record
+    todo = [(name, plan) for name, plan in zip(names, plans, strict=True) if any(name not in r for r in records)]
+    resumed = len(names) - len(todo)
+    configs = [config for config, _ in targets]
 
+    def write_indexes(complete: bool) -> list[dict]:
+        return [
+            _write_index(out_dir, header, names, kept, complete=complete)
+            for out_dir, header, kept in zip(out_dirs, headers, records, strict=True)
+        ]
+
+    def done(shard: list[ShardRecord]) -> None:
+        for kept, record in zip(records, shard, strict=True):
+            kept[record.name] = record
+        write_indexes(False)
+        bar.update()
+
+    write_indexes(False)
     bar = tqdm(total=len(plans), initial=resumed, desc=f"build {options.source}", unit="shard", disable=not progress)
     if workers <= 1:
         for name, plan in todo:
-            records[name] = build_shard(options, config, shard_dir, name, plan)
-            _write_index(out_dir, header, names, records, complete=False)
-            bar.update()
+            done(build_shard(options, configs, shard_dirs, name, plan))
     else:
         context = get_context("spawn")
         with ProcessPoolExecutor(workers, context, initializer=_end_with_parent, initargs=(os.getpid(),)) as pool:
-            futures = [pool.submit(build_shard, options, config, shard_dir, name, plan) for name, plan in todo]
+            futures = [pool.submit(build_shard, options, configs, shard_dirs, name, plan) for name, plan in todo]
             try:
                 for future in as_completed(futures):
-                    record = future.result()
-                    records[record.name] = record
-                    _write_index(out_dir, header, names, records, complete=False)
-                    bar.update()
+                    done(future.result())
             except BrokenProcessPool as error:
                 raise RuntimeError(
                     f"a builder worker process died ({error}); rerun the same command to resume the build"
@@ -178,17 +224,20 @@ def build_dataset(
                 for future in futures:
                     future.cancel()
     bar.close()
-    index = _write_index(out_dir, header, names, records, complete=True)
-    return BuildSummary(
-        out=str(out_dir),
-        shards=len(names),
-        samples=index["samples"],
-        units=len(units),
-        built_now=len(todo),
-        resumed=resumed,
-        skipped=index["skipped"],
-        seconds=time.perf_counter() - start,
-    )
+    seconds = time.perf_counter() - start
+    return [
+        BuildSummary(
+            out=str(out_dir),
+            shards=len(names),
+            samples=index["samples"],
+            units=len(units),
+            built_now=len(todo),
+            resumed=resumed,
+            skipped=index["skipped"],
+            seconds=seconds,
+        )
+        for out_dir, index in zip(out_dirs, write_indexes(True), strict=True)
+    ]
 
 
 def _end_with_parent(parent: int) -> None:
@@ -228,49 +277,63 @@ def sample_problem(sample: TargetSample) -> str | None:
 
 
 def build_shard(
-    options: SourceOptions, config: SampleConfig, shard_dir: Path, name: str, units: list[dict]
-) -> ShardRecord:
-    """Build one shard and write it atomically; bad units and samples are skipped and counted.
+    options: SourceOptions,
+    configs: Sequence[SampleConfig],
+    shard_dirs: Sequence[Path],
+    name: str,
+    units: list[dict],
+) -> list[ShardRecord]:
+    """Build one shard for every config (each scene read once) and write each atomically into its folder.
+
+    Bad units and samples are skipped and counted, per config.
 
     Raises:
-        OSError: If the shard cannot be written; the message names the file.
+        OSError: If a shard cannot be written; the message names the file.
     """
-    samples: list[TargetSample] = []
-    skipped: Counter[str] = Counter()
-    examples: list[str] = []
+    samples: list[list[TargetSample]] = [[] for _ in configs]
+    skipped: list[Counter[str]] = [Counter() for _ in configs]
+    examples: list[list[str]] = [[] for _ in configs]
 
-    def skip(reason: str, error: Exception | str) -> None:
-        skipped[reason] += 1
-        if len(examples) < 10:
-            examples.append(str(error))
+    def skip(k: int, reason: str, error: Exception | str) -> None:
+        skipped[k][reason] += 1
+        if len(examples[k]) < 10:
+            examples[k].append(str(error))
 
     for unit in units:
         try:
             for scene, targets in unit_scenes(options, unit):
                 for target in targets:
-                    try:
-                        # absurd inputs overflow here; sample_problem names them, numpy's warning would only be noise
-                        with np.errstate(over="ignore", invalid="ignore"):
-                            sample = build_sample(scene, int(target), config)
-                    except FiMDataError as error:
-                        skip(f"sample: {error.field}", error)
-                        continue
-                    problem = sample_problem(sample)
-                    if problem is not None:
-                        where = scene.source_file or f"scene {scene.scenario_id}"
-                        skip(f"sample: {problem}", f"{where}: track {sample.track_id}: {problem}")
-                        continue
-                    samples.append(sample)
+                    for k, config in enumerate(configs):
+                        try:
+                            # absurd inputs overflow here; sample_problem names them, numpy's warning is only noise
+                            with np.errstate(over="ignore", invalid="ignore"):
+                                sample = build_sample(scene, int(target), config)
+                        except FiMDataError as error:
+                            skip(k, f"sample: {error.field}", error)
+                            continue
+                        problem = sample_problem(sample)
+                        if problem is not None:
+                            where = scene.source_file or f"scene {scene.scenario_id}"
+                            skip(k, f"sample: {problem}", f"{where}: track {sample.track_id}: {problem}")
+                            continue
+                        samples[k].append(sample)
         except FiMDataError as error:
-            skip(f"scene: {error.field}", error)
+            for k in range(len(configs)):
+                skip(k, f"scene: {error.field}", error)
         except Exception as error:  # noqa: BLE001 - a batch job counts what it cannot read, never aborts
-            skip(f"scene: {type(error).__name__}", error)
-    if samples:
-        arrays = stack_samples(samples)
-        atomic_write(shard_dir / f"{name}.npz", lambda tmp: _savez(tmp, arrays))
-    record = ShardRecord(name=name, samples=len(samples), units=len(units), skipped=dict(skipped), examples=examples)
-    _atomic_write_text(shard_dir / f"{name}.json", json.dumps(asdict(record), indent=1))
-    return record
+            for k in range(len(configs)):
+                skip(k, f"scene: {type(error).__name__}", error)
+    records = []
+    for k, shard_dir in enumerate(shard_dirs):
+        if samples[k]:
+            arrays = stack_samples(samples[k])
+            atomic_write(shard_dir / f"{name}.npz", lambda tmp, arrays=arrays: _savez(tmp, arrays))
+        record = ShardRecord(
+            name=name, samples=len(samples[k]), units=len(units), skipped=dict(skipped[k]), examples=examples[k]
+        )
+        _atomic_write_text(shard_dir / f"{name}.json", json.dumps(asdict(record), indent=1))
+        records.append(record)
+    return records
 
 
 def stack_samples(samples: list[TargetSample]) -> dict[str, np.ndarray]:
