@@ -38,6 +38,15 @@
 # 1.527) only if one of its fine-tuned runs validates lower than 1.527 on the same split; then choose_run picks among
 # its runs and the pick is calibrated and shipped as before. Otherwise the scale is removed again and fim_real.pt stays.
 # Result (22:44 UTC): the fine-tuned seeds validated at 1.532 / 1.478 / 1.450, so the scale stays and seed 2 shipped.
+#
+# An experiment, not a recipe (written 2026-12-25 01:57 UTC, before its runs): the same fine-tuning from a better
+# highway-env starting point, the broad recipe's 456k continuation (runs/broad_10x_s0/calibrated.pt, highway val
+# 1.157 against 1.289 for the shipped highway file, which failed the closed-loop gate and is not in the repository):
+#   .venv/bin/python benchmarks/real_pooled.py --variants finetune --out runs/bench_real_init456k \
+#       --init-from runs/broad_10x_s0/calibrated.pt
+# It ships nothing (its starting file cannot be rebuilt from a fresh clone without that run). It asks whether a
+# better highway file makes a better real one: if its seeds validate lower than this recipe's (1.532 / 1.478 /
+# 1.450), the real file is fine-tuned again once a better highway file ships (train.init_from: highway).
 out: runs/real
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
