@@ -41,6 +41,7 @@ import yaml
 
 from benchmarks._common import machine_line, utc_stamp
 from benchmarks.learning_curve import read_curve
+from fim_predictor.checkpoint import CheckpointError
 
 METRIC = "brier-minFDE_6"
 GATE_RUNS = (  # (name, closed_loop.py arguments): the rule's closed-loop study
@@ -179,6 +180,11 @@ def gate(candidate: dict[str, Any], current: dict[str, Any]) -> dict[str, Any]:
 
 
 def _calibrate_and_export(candidate: Candidate, folder: Path, threads: int) -> tuple[Path, dict[str, Any]]:
+    """Calibrate the candidate's ``best.pt`` and export it into ``folder`` (reused when there).
+
+    Raises:
+        CheckpointError: If its ``best.pt`` cannot be read or calibrated.
+    """
     from fim_predictor.export import export_weights
     from fim_predictor.temperature import main as calibrate
 
@@ -190,7 +196,7 @@ def _calibrate_and_export(candidate: Candidate, folder: Path, threads: int) -> t
         argv = ["--checkpoint", str(candidate.run / "best.pt"), "--data", str(val), "--out", str(calibrated)]
         code = calibrate([*argv, "--json", str(fit), "--threads", str(threads)])
         if code:
-            raise SystemExit(f"ship_highway: calibrating {candidate.run / 'best.pt'} failed ({code})")
+            raise CheckpointError(f"calibrating {candidate.run / 'best.pt'} failed (fim calibrate exit status {code})")
     exported = folder / "fim_highway.pt"
     if not exported.is_file():
         export_weights(calibrated, exported)
@@ -228,15 +234,23 @@ def main(argv: list[str] | None = None) -> int:
         "tried": [],
         "winner": None,
     }
-    current_digest = weights_digest(args.current)
+    try:
+        current_digest = weights_digest(args.current)
+    except CheckpointError as error:
+        p.error(f"--current: {error}")
     current_runs = None
     for candidate in order:
         tried: dict[str, Any] = {"run": str(candidate.run)}
         record["tried"].append(tried)
-        if weights_digest(candidate.run / "best.pt") == current_digest:  # calibration leaves the weights alone
-            tried["verdict"] = "the current file: it stays"
-            break
-        exported, fit = _calibrate_and_export(candidate, args.out / candidate.run.name, args.threads)
+        try:
+            if weights_digest(candidate.run / "best.pt") == current_digest:  # calibration leaves the weights alone
+                tried["verdict"] = "the current file: it stays"
+                break
+            exported, fit = _calibrate_and_export(candidate, args.out / candidate.run.name, args.threads)
+        except CheckpointError as error:  # one unreadable run is skipped and named, the next one is tried
+            tried["verdict"] = f"skipped: {error}"
+            print(f"{candidate.run}: skipped: {error}", flush=True)
+            continue
         tried |= {"exported": str(exported), "calibration": fit}
         if current_runs is None:
             current_runs = closed_loop_runs(args.current, args.out / "gate", closed_loop.main, gate_runs)

@@ -157,3 +157,21 @@ def test_a_candidate_with_the_current_files_weights_ends_the_search(val_split, t
     record = json.loads((out / "ship.json").read_text())
     assert record["tried"][0]["verdict"] == "the current file: it stays" and record["winner"] is None
     assert current.read_bytes() == before and not (out / "gate").exists()  # no closed-loop run was needed
+
+
+def test_an_unreadable_candidate_is_skipped_and_named_and_a_missing_current_file_is_refused(val_split, tmp_path):
+    from fim_predictor.export import export_weights
+
+    old = write_run(tmp_path / "old", val=val_split, best=1.2, seed=0, steps=10, weights_seed=0)
+    broken = write_run(tmp_path / "broken", val=val_split, best=1.1, seed=0, steps=20, weights_seed=1)
+    (broken / "best.pt").write_bytes(b"not a checkpoint")
+    current = export_weights(old / "best.pt", tmp_path / "current.pt")
+    out = tmp_path / "ship"
+    assert ship.main([str(old), str(broken), "--current", str(current), "--out", str(out), "--quick"]) == 0
+    record = json.loads((out / "ship.json").read_text())
+    assert record["order"] == [str(broken), str(old)]
+    assert record["tried"][0]["verdict"].startswith("skipped: ") and "broken" in record["tried"][0]["verdict"]
+    assert record["tried"][1]["verdict"] == "the current file: it stays"
+    with pytest.raises(SystemExit) as stop:
+        ship.main([str(old), "--current", str(tmp_path / "missing.pt"), "--out", str(out)])
+    assert stop.value.code == 2
