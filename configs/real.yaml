@@ -47,6 +47,8 @@
 # It ships nothing (its starting file cannot be rebuilt from a fresh clone without that run). It asks whether a
 # better highway file makes a better real one: if its seeds validate lower than this recipe's (1.532 / 1.478 /
 # 1.450), the real file is fine-tuned again once a better highway file ships (train.init_from: highway).
+# Result (02:17 UTC): validation 1.506 / 1.413 / 1.404, lower on every seed; the evaluation windows (read for the
+# report) do not follow (pooled 1.435 +- 0.020 at T = 1 against 1.425 +- 0.007). benchmarks/RESULTS.md, real data.
 out: runs/real
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
