@@ -3,7 +3,7 @@
 One command runs every stage (each resumable; finished work is reused):
 
 1. ``build``: the corpus of a recipe (``configs/bench_highway_3s.yaml`` / ``_6s.yaml``) into ``<out>/{train,val,test}``
-   with the dataset builder (:func:`fim_predictor.data.builder.build_dataset`, resumable shards). GRT-M / GRT-L
+   with the dataset builder (:func:`fim_predictor.data.builder.build_datasets`, resumable shards). GRT-M / GRT-L
    need their demonstration paths rasterised from a longer future, so their variants build the same scenes again
    into ``<out>/grt{M,L}/{train,val}`` (the test split of ``S`` serves all three: the metrics use only the future).
 2. ``baselines``: constant velocity, constant velocity along the nearest lane (each 1 mode, and 6 modes) on the test
@@ -61,7 +61,7 @@ from benchmarks._common import (
     model_predictor,
 )
 from fim_env.sample import SampleConfig
-from fim_predictor.data.builder import build_dataset, build_datasets
+from fim_predictor.data.builder import build_datasets
 from fim_predictor.data.dataset import Batch, ShardDataset
 from fim_predictor.data.labels import maneuver_labels
 from fim_predictor.data.presets import preset
@@ -216,31 +216,32 @@ def build_split(
     recipe: Recipe, split: str, *, horizon: str = "S", workers: int = 1, limit: int | None = None, progress: bool = True
 ) -> dict[str, Any]:
     """Build (or resume) one split; returns the builder's summary plus wall time."""
-    start = time.perf_counter()
-    summary = build_dataset(
-        recipe.options[split],
-        grt_sample_config(recipe, horizon),
-        split_dir(recipe, split, horizon),
-        units_per_shard=recipe.units_per_shard,
-        workers=workers,
-        limit=limit,
-        progress=progress,
-    )
-    return {**dataclasses.asdict(summary), "wall_seconds": time.perf_counter() - start}
+    return build_split_horizons(recipe, split, [horizon], workers=workers, limit=limit, progress=progress)[horizon]
 
 
 def build_split_horizons(
-    recipe: Recipe, split: str, horizons: Sequence[str], *, workers: int = 1, progress: bool = True
+    recipe: Recipe,
+    split: str,
+    horizons: Sequence[str],
+    *,
+    workers: int = 1,
+    limit: int | None = None,
+    progress: bool = True,
 ) -> dict[str, dict[str, Any]]:
     """Build (or resume) one split at several GRT horizons in one pass, each scene simulated once.
 
     Returns:
-        Per horizon, what :func:`build_split` returns (the wall time is the pass's).
+        Per horizon, the builder's summary plus the pass's wall time.
     """
     start = time.perf_counter()
     targets = [(grt_sample_config(recipe, h), split_dir(recipe, split, h)) for h in horizons]
     summaries = build_datasets(
-        recipe.options[split], targets, units_per_shard=recipe.units_per_shard, workers=workers, progress=progress
+        recipe.options[split],
+        targets,
+        units_per_shard=recipe.units_per_shard,
+        workers=workers,
+        limit=limit,
+        progress=progress,
     )
     wall = time.perf_counter() - start
     return {h: {**dataclasses.asdict(s), "wall_seconds": wall} for h, s in zip(horizons, summaries, strict=True)}

@@ -606,8 +606,7 @@ def write_tables(plan: Plan, path: Path = RESULTS) -> str:
 
 # ------------------------------------------------------------------------------------------------ commands
 def build(plan: Plan, workers: int) -> None:
-    """Build every split every table needs (GRT-M / L train and val where a table has them, in the same pass as
-    GRT-S); resumable."""
+    """Build every split every table needs; resumable. GRT-M / L train and val come in GRT-S's pass."""
     needed: dict[str, set[str]] = {}
     for table in plan.tables:
         needed.setdefault(table.corpus, {"S"}).update(variant_horizon(v) for _, v in table.rows)
