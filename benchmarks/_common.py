@@ -91,6 +91,15 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def cpu_isa() -> str:
+    """The widest vector instruction set PyTorch's CPU kernels use here (``"AVX512"``, ``"AVX2"``, ...).
+
+    Two machines that report the same model name (``AMD EPYC``) may differ in it, and with it in speed and in the
+    last bits of numpy's and torch's float results, which is enough for a chaotic highway-env episode to diverge.
+    """
+    return str(torch.backends.cpu.get_cpu_capability())
+
+
 def load_average() -> float:
     """The 1-minute load average (``nan`` where the OS does not tell)."""
     return os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
@@ -124,13 +133,14 @@ def machine_info(device: torch.device | str | None = None, *, git: bool = False)
         git: Add :func:`git_state` (the commit measured and whether the tree had changes).
 
     Returns:
-        ``date`` (:func:`utc_stamp`), ``cpu``, ``cpu_count``, ``python``, ``torch``, ``threads`` (torch's
-        intra-op threads now) and ``load_average``, plus the optional keys above. A benchmark may add
-        ``load_average_end`` when it finishes.
+        ``date`` (:func:`utc_stamp`), ``cpu``, ``cpu_isa`` (:func:`cpu_isa`), ``cpu_count``, ``python``,
+        ``torch``, ``threads`` (torch's intra-op threads now) and ``load_average``, plus the optional keys above. A
+        benchmark may add ``load_average_end`` when it finishes.
     """
     info: dict[str, Any] = {
         "date": utc_stamp(),
         "cpu": cpu_name(),
+        "cpu_isa": cpu_isa(),
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "torch": torch.__version__,
@@ -150,12 +160,13 @@ def machine_info(device: torch.device | str | None = None, *, git: bool = False)
 def describe_machine(info: Mapping[str, Any]) -> str:
     """One line from a :func:`machine_info` record (its date left out).
 
-    ``"<cpu> (<n> CPUs)[, <gpu>], torch <version> with <t> thread(s), load average <a>[ at start, <b> at the
+    ``"<cpu> (<n> CPUs[, <isa>])[, <gpu>], torch <version> with <t> thread(s), load average <a>[ at start, <b> at the
     end][; git <commit>[ (with local changes)]]"``.
     """
     gpu = f", {info['gpu']}" if "gpu" in info else ""
+    isa = f", {info['cpu_isa']}" if info.get("cpu_isa") else ""  # records from before it was kept have none
     text = (
-        f"{info['cpu']} ({info['cpu_count']} CPUs){gpu}, torch {info['torch']} with {info['threads']} thread(s), "
+        f"{info['cpu']} ({info['cpu_count']} CPUs{isa}){gpu}, torch {info['torch']} with {info['threads']} thread(s), "
         f"load average {info['load_average']:.1f}"
     )
     if "load_average_end" in info:

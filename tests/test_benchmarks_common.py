@@ -30,3 +30,16 @@ def test_append_results_adds_a_section_once(tmp_path):
     append_results("first", title="## A", path=path)
     append_results("second", title="## A", path=path)
     assert path.read_text() == "## A\n\nfirst\n\nsecond\n"
+
+
+def test_machine_line_names_the_vector_isa():
+    import torch
+
+    from benchmarks._common import describe_machine, machine_info
+
+    info = machine_info()
+    assert info["cpu_isa"] == torch.backends.cpu.get_cpu_capability()
+    line = describe_machine(info)
+    assert f"({info['cpu_count']} CPUs, {info['cpu_isa']})" in line
+    old = {k: v for k, v in info.items() if k != "cpu_isa"}  # a record written before the field was kept
+    assert f"({info['cpu_count']} CPUs)," in describe_machine(old)
