@@ -414,6 +414,7 @@ def run_job(plan: Plan, job: Job, *, test_limit: int | None = None) -> dict[str,
         "train_minutes": float(elapsed) / 60.0 if elapsed else train_minutes,
         "test_minutes": (time.perf_counter() - start) / 60.0,
         "test_samples": int(metrics["all"]["count"]),
+        "test_digest": test.content_digest(),  # of the whole split, which build of it was read
         "commit": git_state().get("commit"),
         "machine": machine_line(),
         "date": utc_stamp(),
@@ -501,6 +502,31 @@ def _fmt(stats: tuple[float, float, int], seeds: int) -> str:
     return text if n == seeds else f"{text} ({n} of {seeds} seeds)"
 
 
+def scored_builds(records: Sequence[dict[str, Any]]) -> dict[tuple[int, str | None], list[dict[str, Any]]]:
+    """The records grouped by the build of the test split they were scored on: ``(samples, content digest)``.
+
+    The digest (:meth:`ShardDataset.content_digest`) is ``None`` in records written before it was kept.
+    """
+    out: dict[tuple[int, str | None], list[dict[str, Any]]] = {}
+    for r in records:
+        samples = int(r.get("test_samples") or r["test"]["all"]["count"])
+        out.setdefault((samples, r.get("test_digest")), []).append(r)
+    return out
+
+
+def _builds_note(plan: Plan, records: dict[Job, dict[str, Any]], table: StudyTable) -> list[str]:
+    """A line under a table whose runs read more than one build of its test split (a corpus rebuilt elsewhere)."""
+    rows = [r for _, v in table.rows for r in _row_records(plan, records, table.corpus, v)]
+    builds = scored_builds(rows)
+    if len(builds) < 2:
+        return []
+    parts = []
+    for (samples, digest), group in builds.items():
+        runs = ", ".join(f"{r['variant']} s{r['seed']}" for r in group)
+        parts.append(f"{samples:,} samples ({f'digest {digest[:12]}' if digest else 'digest not recorded'}): {runs}")
+    return [f"Runs scored on {len(builds)} builds of this test split: " + "; ".join(parts) + ".", ""]
+
+
 def tables_markdown(
     plan: Plan, records: dict[Job, dict[str, Any]], base: dict[str, dict[str, Any]] | None = None
 ) -> str:
@@ -531,6 +557,7 @@ def tables_markdown(
                 m = groups["all"]
                 lines.append(f"| {name} | " + " | ".join(f"{m[k]:.3f}" for k in METRICS) + " | - | - |")
         lines.append("")
+        lines += _builds_note(plan, records, table)
     lines += curves_markdown(plan, records)
     lines += [
         "### The paper's claims",

@@ -88,6 +88,22 @@ def test_parallel_build_equals_serial(nuscenes_reference, shared_data, tmp_path)
     assert a.keys() == b.keys()
     for k in a:
         assert np.array_equal(a[k], b[k]), k
+    # the same samples, whatever the zip members' times: the same content digest
+    assert ShardDataset(tmp_path / "par").content_digest() == ShardDataset(nuscenes_reference).content_digest()
+
+
+def test_content_digest_changes_with_one_value(nuscenes_reference, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(nuscenes_reference, copy)
+    shard = copy / "shards" / "shard_00002.npz"
+    with np.load(shard) as data:
+        arrays = {k: data[k].copy() for k in data.files}
+    arrays["future"][0, -1, 0] += 1e-3  # one coordinate of one sample's last future step
+    np.savez_compressed(shard, **arrays)
+    digest = ShardDataset(copy).content_digest()
+    assert len(digest) == 64 and digest != ShardDataset(nuscenes_reference).content_digest()
 
 
 def test_builder_survives_kill_9_and_resumes(nuscenes_reference, shared_data, tmp_path):

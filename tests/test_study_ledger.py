@@ -16,6 +16,7 @@ import yaml
 
 from benchmarks import study
 from benchmarks.accuracy_highway import TABLES
+from fim_predictor.data.dataset import ShardDataset
 
 TINY_CORPUS = {
     "name": "tiny",
@@ -203,6 +204,8 @@ def test_next_trains_scores_and_writes_the_ledger(tmp_path: Path) -> None:
     assert data["variant"] == "vanilla" and data["seed"] == 0 and data["samples_seen"] == 8 and data["steps"] == 2
     assert data["test"]["all"]["count"] == 2 and data["machine"] and data["budget"] == "8 samples"
     assert isinstance(data["val_curve"], list)
+    test_split = study.split_dir(study._recipe(plan, "tiny"), "test")
+    assert data["test_digest"] == ShardDataset(test_split).content_digest()
     assert (plan.ledger / "tiny" / "baselines.json").is_file()
     assert not (study.run_dir(plan, first) / "LOCK").exists()
     assert study.next_jobs(plan, 1) == [study.jobs(plan)[1]]
@@ -234,3 +237,22 @@ def test_validation_curves_read_rendered_and_backfilled(tmp_path: Path) -> None:
     assert "| row | 4 | 8 |" in text  # samples seen (in thousands from 1k on)
     assert "| QIRL (`full`), 2 seed(s) | 2.100 | 1.500 |" in text
     assert "Vanilla (`vanilla`), " not in text  # a row without curves is left out
+
+
+def test_a_table_read_on_two_builds_of_its_test_split_says_so(tmp_path: Path) -> None:
+    plan = study.load_plan(tiny_plan(tmp_path, seeds=(0, 1)))
+    job = study.Job
+    for seed in (0, 1):
+        land(plan, job("tiny", "vanilla", seed), 2.0)
+        land(plan, job("tiny", "full", seed), 1.0)
+    text = study.tables_markdown(plan, study.landed(plan))
+    assert "builds of this test split" not in text  # records without a digest, of one sample count: one build
+    path = study.result_path(plan, job("tiny", "full", 1))
+    data = json.loads(path.read_text())
+    path.write_text(json.dumps({**data, "test_samples": 9, "test_digest": "ab" * 32}))
+    text = study.tables_markdown(plan, study.landed(plan))
+    assert (
+        "Runs scored on 2 builds of this test split: 10 samples (digest not recorded): vanilla s0, vanilla s1, "
+        "full s0; 9 samples (digest abababababab): full s1." in text
+    )
+    assert text.count("builds of this test split") == 2  # t4 and t7, the tables with the full model's runs

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections import OrderedDict
 from collections.abc import Callable
@@ -76,6 +77,22 @@ class ShardDataset(Dataset[TargetSample]):
         shard, local = self._position(index)
         arrays = self._shard(shard)
         return TargetSample(**{name: arrays[name][local] for name in TargetSample.field_names()})
+
+    def content_digest(self) -> str:
+        """sha256 of every sample's fields, shard by shard in index order: equal for two builds of equal samples.
+
+        The shards' file bytes would not do: a zip member records the time it was written. Two builds of one recipe
+        on machines whose floating point differs in the last bits can give different samples (a highway-env episode
+        is chaotic), which this tells where a sample count may not.
+        """
+        digest = hashlib.sha256()
+        for k in range(len(self.shard_names)):
+            arrays = self._shard(k)
+            for name in TargetSample.field_names():
+                array = np.ascontiguousarray(arrays[name])  # (S, ...) per field
+                digest.update(f"{name}:{array.dtype.str}:{array.shape}".encode())
+                digest.update(array.tobytes())
+        return digest.hexdigest()
 
     def locate(self, index: int) -> str:
         """Where sample ``index`` is stored, for messages: ``"<root>/shards/shard_00003.npz sample 5"``."""
