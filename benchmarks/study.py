@@ -415,13 +415,19 @@ def run_job(plan: Plan, job: Job, *, test_limit: int | None = None) -> dict[str,
         "test_minutes": (time.perf_counter() - start) / 60.0,
         "test_samples": int(metrics["all"]["count"]),
         "test_digest": test.content_digest(),  # of the whole split, which build of it was read
-        "commit": git_state().get("commit"),
+        **_commit(),
         "machine": machine_line(),
         "date": utc_stamp(),
         "test": metrics,
     }
     _write_json(result_path(plan, job), record)
     return record
+
+
+def _commit() -> dict[str, Any]:
+    """``commit`` (HEAD's short hash, ``None`` without git) and ``dirty`` (tracked files changed) for a record."""
+    state = git_state()
+    return {"commit": state["git_commit"] or None, "dirty": state["git_dirty"]}
 
 
 def commit_result(paths: Sequence[Path], job: Job) -> bool:

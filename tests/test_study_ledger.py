@@ -206,6 +206,8 @@ def test_next_trains_scores_and_writes_the_ledger(tmp_path: Path) -> None:
     assert isinstance(data["val_curve"], list)
     test_split = study.split_dir(study._recipe(plan, "tiny"), "test")
     assert data["test_digest"] == ShardDataset(test_split).content_digest()
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=study.ROOT, capture_output=True, text=True)
+    assert data["commit"] == (head.stdout.strip() or None) and isinstance(data["dirty"], bool)
     assert (plan.ledger / "tiny" / "baselines.json").is_file()
     assert not (study.run_dir(plan, first) / "LOCK").exists()
     assert study.next_jobs(plan, 1) == [study.jobs(plan)[1]]
