@@ -387,6 +387,7 @@ def run_job(plan: Plan, job: Job, *, test_limit: int | None = None) -> dict[str,
     from fim_predictor.training.trainer import train
 
     torch.set_num_threads(1)
+    code = _commit()  # the code this process runs, read before the ledger moves HEAD while it trains
     config = train_config(plan, job)
     start = time.perf_counter()
     result = train(config, resume="auto")
@@ -415,7 +416,7 @@ def run_job(plan: Plan, job: Job, *, test_limit: int | None = None) -> dict[str,
         "test_minutes": (time.perf_counter() - start) / 60.0,
         "test_samples": int(metrics["all"]["count"]),
         "test_digest": test.content_digest(),  # of the whole split, which build of it was read
-        **_commit(),
+        **code,
         "machine": machine_line(),
         "date": utc_stamp(),
         "test": metrics,
@@ -425,7 +426,10 @@ def run_job(plan: Plan, job: Job, *, test_limit: int | None = None) -> dict[str,
 
 
 def _commit() -> dict[str, Any]:
-    """``commit`` (HEAD's short hash, ``None`` without git) and ``dirty`` (tracked files changed) for a record."""
+    """``commit`` (HEAD's short hash, ``None`` without git) and ``dirty`` (tracked files changed) for a record.
+
+    Read when a run starts: other runs land and commit while it trains, and a record names the code that made it.
+    """
     state = git_state()
     return {"commit": state["git_commit"] or None, "dirty": state["git_dirty"]}
 
