@@ -94,8 +94,9 @@ def cpu_name() -> str:
 def cpu_isa() -> str:
     """The widest vector instruction set PyTorch's CPU kernels use here (``"AVX512"``, ``"AVX2"``, ...).
 
-    Two machines that report the same model name (``AMD EPYC``) may differ in it, and with it in speed and in the
-    last bits of numpy's and torch's float results, which is enough for a chaotic highway-env episode to diverge.
+    Two machines that report the same model name (``AMD EPYC``) may differ in it, and with it in speed and in which
+    kernels compute a float result (the broad highway-env corpus built on two such machines differed in 10 of 12,020
+    test samples; the docs' building guide says what was checked).
     """
     return str(torch.backends.cpu.get_cpu_capability())
 

@@ -82,8 +82,8 @@ class ShardDataset(Dataset[TargetSample]):
         """sha256 of every sample's fields, shard by shard in index order: equal for two builds of equal samples.
 
         The shards' file bytes would not do: a zip member records the time it was written. Two builds of one recipe
-        on machines whose floating point differs in the last bits can give different samples (a highway-env episode
-        is chaotic), which this tells where a sample count may not.
+        on two machines can hold different samples (the building guide has a case), which this tells where a sample
+        count may not.
         """
         digest = hashlib.sha256()
         for k in range(len(self.shard_names)):
