@@ -9,13 +9,15 @@ there). A run is one ``(corpus, variant, seed)``: the full model's runs are shar
     .venv/bin/python benchmarks/study.py --build                 # every corpus the plan needs, once (both cores)
     .venv/bin/python benchmarks/study.py --next --parallel 2     # the next two missing runs, committed as they land
     .venv/bin/python benchmarks/study.py --next --count 0        # ... until the plan is complete
+    .venv/bin/python benchmarks/study.py --next --table table7   # only Table 7's runs (repeatable)
     .venv/bin/python benchmarks/study.py --status                # what has landed, what runs, what is missing
     .venv/bin/python benchmarks/study.py --tables                # the tables in RESULTS.md from what has landed
     .venv/bin/python benchmarks/study.py --backfill-curves       # validation curves into ledger files without them
 
 ``--next`` takes the plan's runs in order (table by table, seed-major inside a table, so a table fills at 1, 2 and
 then 3 seeds), first any run that was started and not finished (its ``last.pt`` is resumed), and skips the runs
-another ``--next`` holds (a lock file with its pid; a dead holder's lock is taken over). Each finished run writes
+another ``--next`` holds (a lock file with its pid; a dead holder's lock is taken over) and the runs whose corpus is
+not completely built (its ``index.json`` says ``complete``), saying so once. Each finished run writes
 ``benchmarks/study/<corpus>/<variant>-seed<k>.json`` (write then rename): its test metrics per scenario group, its
 best validation score, the seed, the commit, the machine, minutes, samples seen; with ``--commit`` (the default of
 ``--next``) that one file is committed at once, so a stop loses at most the runs in flight.
@@ -308,10 +310,47 @@ def status(plan: Plan) -> dict[str, list[Job]]:
     return out
 
 
-def next_jobs(plan: Plan, count: int) -> list[Job]:
-    """The next ``count`` runs to do: unfinished ones first (resumed), then missing ones in plan order."""
+def next_jobs(plan: Plan, count: int, tables: Sequence[str] = ()) -> list[Job]:
+    """The next ``count`` runs to do: unfinished ones first (resumed), then missing ones in plan order.
+
+    ``tables``: only the runs of these tables (keys such as ``"table7"``); empty: every table's.
+    """
     state = status(plan)
-    return (state["started"] + state["missing"])[:count]
+    wanted = set(table_jobs(plan, tables))
+    return [j for j in state["started"] + state["missing"] if j in wanted][:count]
+
+
+def table_jobs(plan: Plan, tables: Sequence[str] = ()) -> list[Job]:
+    """The runs of the named tables, in plan order (every run of the plan when ``tables`` is empty).
+
+    Raises:
+        ValueError: A key that is not a table of the plan.
+    """
+    keys = {t.key for t in plan.tables}
+    unknown = [k for k in tables if k not in keys]
+    if unknown:
+        raise ValueError(f"study plan: no table {unknown[0]!r}; its tables are {sorted(keys)}")
+    if not tables:
+        return jobs(plan)
+    chosen = [t for t in plan.tables if t.key in tables]
+    return [j for j in jobs(plan) if any(j.corpus == t.corpus and j.variant in {v for _, v in t.rows} for t in chosen)]
+
+
+def unbuilt(plan: Plan, job: Job) -> str | None:
+    """Why a run cannot start yet (a split it reads is not completely built), or None when it can.
+
+    A run on a half-built corpus would train on the shards that happen to be there, so ``--next`` leaves it.
+    """
+    recipe = _recipe(plan, job.corpus)
+    for split in SPLITS:
+        folder = split_dir(recipe, split, variant_horizon(job.variant))
+        try:
+            complete = json.loads((folder / "index.json").read_text()).get("complete", False)
+        except (OSError, ValueError):
+            complete = False
+        if not complete:
+            return f"{os.path.relpath(folder, ROOT)} is not completely built (run study.py --build)"
+    return None
 
 
 # ------------------------------------------------------------------------------------------------ one run
@@ -656,16 +695,35 @@ def build(plan: Plan, workers: int) -> None:
                 print(f"{corpus} {split} (GRT-{horizon}): {summary['samples']} samples", flush=True)
 
 
-def run_next(plan: Plan, *, count: int, parallel: int, commit: bool, test_limit: int | None = None) -> list[Job]:
-    """Run up to ``count`` next runs (0: until none is left), ``parallel`` at once, each in its own process."""
+def run_next(
+    plan: Plan,
+    *,
+    count: int,
+    parallel: int,
+    commit: bool,
+    tables: Sequence[str] = (),
+    test_limit: int | None = None,
+) -> list[Job]:
+    """Run up to ``count`` next runs (0: until none is left), ``parallel`` at once, each in its own process.
+
+    ``tables`` limits them to those tables' runs; a run whose corpus is not completely built is left (said once).
+    """
     done: list[Job] = []
     running: list[tuple[subprocess.Popen, Job]] = []
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     started = 0
+    told: set[Job] = set()
     while True:
         while len(running) < max(1, parallel) and (count == 0 or started < count):
             taken = {j for _, j in running}
-            candidates = [j for j in next_jobs(plan, len(jobs(plan))) if j not in taken]
+            candidates = []
+            for j in next_jobs(plan, len(jobs(plan)), tables):
+                why = None if j in taken else unbuilt(plan, j)
+                if why and j not in told:
+                    print(f"study: leaving {j.name}: {why}", flush=True)
+                    told.add(j)
+                if j not in taken and why is None:
+                    candidates.append(j)
             job = next((j for j in candidates if acquire(plan, j)), None)
             if job is None:
                 break
@@ -714,6 +772,10 @@ def make_parser() -> argparse.ArgumentParser:
     )
     what.add_argument("--one", nargs=3, metavar=("CORPUS", "VARIANT", "SEED"), help=argparse.SUPPRESS)
     p.add_argument("--plan", help="a plan YAML of one's own (see load_plan); default: the paper's, PLAN")
+    p.add_argument(
+        "--table", action="append", default=[], metavar="KEY",
+        help="--next / --status: only this table's runs (repeatable; e.g. table7)",
+    )  # fmt: skip
     p.add_argument("--count", type=int, default=1, help="--next: how many runs (0: until the plan is complete)")
     p.add_argument("--parallel", type=int, default=1, help="--next: runs at once (one core each)")
     p.add_argument("--no-commit", action="store_true", help="--next: leave the ledger files uncommitted")
@@ -733,6 +795,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.count < 0 or args.parallel < 1 or args.workers < 1:
         print("error: --count must be >= 0, --parallel and --workers >= 1", file=sys.stderr)
         return 2
+    try:
+        table_jobs(plan, args.table)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     if args.build:
         build(plan, args.workers)
     elif args.one:
@@ -746,13 +813,15 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({k: v for k, v in record.items() if k != "test"} | {"all": record["test"]["all"]}, indent=1))
     elif args.next:
         finished = run_next(plan, count=args.count, parallel=args.parallel, commit=not args.no_commit,
-                            test_limit=args.test_limit)  # fmt: skip
+                            tables=args.table, test_limit=args.test_limit)  # fmt: skip
         print(f"study: {len(finished)} run(s) landed; {len(status(plan)['missing'])} missing")
     elif args.backfill_curves:
         for job in backfill_curves(plan):
             print(f"study: added the validation curve to {result_path(plan, job)}")
     elif args.status:
+        wanted = set(table_jobs(plan, args.table))
         for state, items in status(plan).items():
+            items = [j for j in items if j in wanted]
             print(f"{state} ({len(items)}): " + (", ".join(j.name for j in items) or "-"))
     else:
         print(write_tables(plan), end="")

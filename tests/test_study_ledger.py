@@ -154,6 +154,38 @@ def test_next_run_choice_locks_and_resume(tmp_path: Path) -> None:
     assert len(state["missing"]) == 3
 
 
+def test_next_keeps_to_the_named_tables_and_to_built_corpora(tmp_path: Path, capsys) -> None:
+    plan = study.load_plan(tiny_plan(tmp_path))
+    job = study.Job
+    t7 = [job("tiny", "full", 0), job("tiny", "full", 1), job("tiny", "unimamba", 0), job("tiny", "unimamba", 1)]
+    assert sorted(study.table_jobs(plan, ["t7"])) == sorted(t7)  # the shared full runs belong to both tables
+    assert study.table_jobs(plan) == study.jobs(plan)
+    land(plan, job("tiny", "full", 0), 1.0)
+    assert study.next_jobs(plan, 9, ["t7"]) == [job("tiny", "full", 1), job("tiny", "unimamba", 0),
+                                                job("tiny", "unimamba", 1)]  # fmt: skip
+    with pytest.raises(ValueError, match="no table 'table9'; its tables are \\['t4', 't7'\\]"):
+        study.table_jobs(plan, ["table9"])
+    assert study.main(["--plan", str(tmp_path / "plan.yaml"), "--status", "--table", "table9"]) == 2
+    assert study.main(["--plan", str(tmp_path / "plan.yaml"), "--status", "--table", "t7"]) == 0
+    out = capsys.readouterr().out
+    assert "landed (1): tiny/full-seed0" in out and "tiny/vanilla" not in out
+    # nothing built: every run waits; a split whose index says incomplete (a build cut off) waits too
+    assert "corpus/train is not completely built" in study.unbuilt(plan, job("tiny", "full", 1))
+    recipe = study._recipe(plan, "tiny")
+    for split in study.SPLITS:
+        folder = study.split_dir(recipe, split)
+        folder.mkdir(parents=True)
+        (folder / "index.json").write_text(json.dumps({"complete": split != "val"}))
+    assert "corpus/val is not completely built" in study.unbuilt(plan, job("tiny", "full", 1))
+    (study.split_dir(recipe, "val") / "index.json").write_text(json.dumps({"complete": True}))
+    assert study.unbuilt(plan, job("tiny", "full", 1)) is None
+    # run_next says why it leaves a run and starts none when none is ready
+    (study.split_dir(recipe, "val") / "index.json").write_text("{")
+    assert study.run_next(plan, count=1, parallel=1, commit=False, tables=["t7"]) == []
+    out = capsys.readouterr().out
+    assert out.count("leaving tiny/") == 3 and "val is not completely built" in out
+
+
 def test_tables_and_claims_from_the_ledger(tmp_path: Path) -> None:
     plan = study.load_plan(tiny_plan(tmp_path, seeds=(0, 1, 2)))
     job = study.Job
