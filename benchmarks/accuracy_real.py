@@ -250,15 +250,17 @@ def read_counted(split: Split, what: str, read: Callable[[], list[Window]]) -> l
         return []
 
 
-def native_windows(scene: Scene, recording: str, history: int, future: int, rate: float) -> list[Window]:
-    """:func:`cut_windows` at the Waymo / NGSIM stride, after checking the recording's rate is the config's.
+def native_windows(
+    scene: Scene, recording: str, history: int, future: int, rate: float, stride: int = WINDOW_STRIDE_10HZ
+) -> list[Window]:
+    """:func:`cut_windows` (by default at the Waymo / NGSIM stride), after checking the recording's rate is ``rate``.
 
     Raises:
         FiMDataError: If the scene's frame rate is not ``rate``.
     """
     if abs(scene.frame_rate - rate) > 1e-3 * rate:
         raise FiMDataError(scene.source_file or recording, "frame_rate", f"{rate:g} Hz", f"{scene.frame_rate:g} Hz")
-    return cut_windows(scene, recording, history, future, WINDOW_STRIDE_10HZ)
+    return cut_windows(scene, recording, history, future, stride)
 
 
 def plan_nuscenes(root: Path, sample: SampleConfig, quick: bool) -> Split:

@@ -112,24 +112,31 @@ def _by_time(split: PooledSplit, windows: list[real.Window], boundary: int) -> t
     return before, after
 
 
-def _native(scene, recording: str, history: int) -> list[real.Window]:
-    return real.native_windows(scene, recording, history, FUTURE, 10.0)
+def _native(scene, recording: str, history: int, stride: int = real.WINDOW_STRIDE_10HZ) -> list[real.Window]:
+    return real.native_windows(scene, recording, history, FUTURE, 10.0, stride)
 
 
-def plan_waymo(root: Path) -> PooledSplit:
+def _strides(train_stride: int | None, default: int) -> tuple[int, str]:
+    """``(steps between training windows, the words for them)``: ``train_stride`` or the dataset's own stride."""
+    steps = default if train_stride is None else train_stride
+    return steps, ("" if steps == default else f"; training windows every {steps / 10:g} s")
+
+
+def plan_waymo(root: Path, train_stride: int | None = None) -> PooledSplit:
     from fim_env.scenes import iter_womd, load_scenarionet
 
     h = HISTORY["waymo"]
+    dense, words = _strides(train_stride, real.WINDOW_STRIDE_10HZ)
     split = PooledSplit(
         "waymo",
         h,
         f"by scene: {real.WAYMO_TRAIN} (ScenarioNet) trains on windows ending by step {WAYMO_VAL_FROM} and validates "
-        f"on those starting there; {real.WAYMO_EVAL} (TFRecord) evaluates; 1.1 s history, a window every 0.5 s",
+        f"on those starting there; {real.WAYMO_EVAL} (TFRecord) evaluates; 1.1 s history, a window every 0.5 s" + words,
     )
 
-    def pickles() -> list[real.Window]:
+    def pickles(stride: int = real.WINDOW_STRIDE_10HZ) -> list[real.Window]:
         scenes = [load_scenarionet(path) for path in sorted((root / "waymo_scenarionet").glob("*.pkl"))]
-        return [w for scene in scenes for w in _native(scene, str(scene.scenario_id), h)]
+        return [w for scene in scenes for w in _native(scene, str(scene.scenario_id), h, stride)]
 
     def tfrecords() -> list[real.Window]:
         return [
@@ -140,21 +147,30 @@ def plan_waymo(root: Path) -> PooledSplit:
         ]
 
     split.train, split.val = _by_time(split, real.read_counted(split, "waymo_scenarionet", pickles), WAYMO_VAL_FROM)
+    if dense != real.WINDOW_STRIDE_10HZ:
+        split.train = _dense_train(real.read_counted(split, "waymo_scenarionet", lambda: pickles(dense)),
+                                   WAYMO_VAL_FROM)  # fmt: skip
     split.eval = real.read_counted(split, "waymo_open_motion", tfrecords)
     return split
 
 
-def plan_interaction(root: Path) -> PooledSplit:
+def _dense_train(windows: list[real.Window], boundary: int) -> list[real.Window]:
+    """The windows ending by ``boundary`` (the training part) of a cut at the training stride."""
+    return [w for w in windows if w.stop <= boundary]
+
+
+def plan_interaction(root: Path, train_stride: int | None = None) -> PooledSplit:
     from fim_env.scenes import load_interaction
 
     h = HISTORY["interaction"]
+    dense, words = _strides(train_stride, real.INTERACTION_STRIDE)
     split = PooledSplit("interaction", h, "")
     parts = []
     for path in sorted((root / "interaction" / "recorded_trackfiles").rglob("vehicle_tracks_*.csv")):
 
-        def read(p: Path = path) -> list[real.Window]:
+        def read(p: Path = path, stride: int = real.INTERACTION_STRIDE) -> list[real.Window]:
             out = []
-            for scene in load_interaction(p, history_steps=h, future_steps=FUTURE, stride=real.INTERACTION_STRIDE):
+            for scene in load_interaction(p, history_steps=h, future_steps=FUTURE, stride=stride):
                 start = int(scene.metadata["first_frame"])
                 recording = f"{scene.metadata['location']}/{p.stem}"
                 out.append(real.Window(recording, start, start + scene.num_steps, scene, scene.target_indices))
@@ -168,6 +184,8 @@ def plan_interaction(root: Path) -> PooledSplit:
         val_at, eval_at = (first + round(round(f * (last - first) / rate) * rate) for f in INTERACTION_PARTS)
         train, rest = _by_time(split, windows, val_at)
         val, evaluate = _by_time(split, rest, eval_at)
+        if dense != real.INTERACTION_STRIDE:
+            train = _dense_train(real.read_counted(split, str(path), lambda p=path: read(p, dense)), val_at)
         split.train += train
         split.val += val
         split.eval += evaluate
@@ -175,53 +193,59 @@ def plan_interaction(root: Path) -> PooledSplit:
             f"{windows[0].recording}: frames [{first}, {val_at}) train, [{val_at}, {eval_at}) validate, "
             f"[{eval_at}, {last}) evaluate"
         )
-    split.description = f"by time: {'; '.join(parts) or 'no recording'}; 1 s history, a window every 1 s"
+    split.description = f"by time: {'; '.join(parts) or 'no recording'}; 1 s history, a window every 1 s" + words
     return split
 
 
-def plan_ngsim(root: Path) -> PooledSplit:
+def plan_ngsim(root: Path, train_stride: int | None = None) -> PooledSplit:
     from fim_env.scenes import load_commonroad
 
     h = HISTORY["ngsim"]
+    dense, words = _strides(train_stride, real.WINDOW_STRIDE_10HZ)
     split = PooledSplit(
         "ngsim",
         h,
         f"by scene: {real.NGSIM_TRAIN} trains on windows ending by step {NGSIM_VAL_FROM} and validates on the later "
-        f"ones; {real.NGSIM_EVAL} evaluates; 1 s history, a window every 0.5 s",
+        f"ones; {real.NGSIM_EVAL} evaluates; 1 s history, a window every 0.5 s" + words,
     )
     folder = root / "commonroad_ngsim"
 
-    def read(name: str) -> list[real.Window]:
-        return real.read_counted(split, name, lambda: _native(load_commonroad(folder / f"{name}.xml"), name, h))
+    def read(name: str, stride: int = real.WINDOW_STRIDE_10HZ) -> list[real.Window]:
+        return real.read_counted(split, name, lambda: _native(load_commonroad(folder / f"{name}.xml"), name, h, stride))
 
     split.train, split.val = _by_time(split, read(real.NGSIM_TRAIN), NGSIM_VAL_FROM)
+    if dense != real.WINDOW_STRIDE_10HZ:
+        split.train = _dense_train(read(real.NGSIM_TRAIN, dense), NGSIM_VAL_FROM)
     split.eval = read(real.NGSIM_EVAL)
     return split
 
 
-def plan_av2(root: Path) -> PooledSplit:
+def plan_av2(root: Path, train_stride: int | None = None) -> PooledSplit:
     from fim_env.scenes import load_av2
 
     h = HISTORY["av2"]
+    dense, words = _strides(train_stride, real.WINDOW_STRIDE_10HZ)
     split = PooledSplit(
         "av2",
         h,
         f"by time: the scenario's windows ending by step {AV2_EVAL_FROM} train, those starting there evaluate; the "
-        "model's 2 s of history, a window every 0.5 s; no validation windows",
+        "model's 2 s of history, a window every 0.5 s; no validation windows" + words,
     )
 
-    def read() -> list[real.Window]:
+    def read(stride: int = real.WINDOW_STRIDE_10HZ) -> list[real.Window]:
         out = []
         for path in sorted((root / "argoverse2" / "forecasting_scenarios").rglob("scenario_*.parquet")):
             scene = load_av2(path)  # each window sets its own current step
-            out.extend(_native(scene, str(scene.scenario_id), h))
+            out.extend(_native(scene, str(scene.scenario_id), h, stride))
         return out
 
     split.train, split.eval = _by_time(split, real.read_counted(split, "argoverse2", read), AV2_EVAL_FROM)
+    if dense != real.WINDOW_STRIDE_10HZ:
+        split.train = _dense_train(real.read_counted(split, "argoverse2", lambda: read(dense)), AV2_EVAL_FROM)
     return split
 
 
-PLANS: dict[str, Callable[[Path], PooledSplit]] = {
+PLANS: dict[str, Callable[..., PooledSplit]] = {
     "waymo": plan_waymo,
     "interaction": plan_interaction,
     "ngsim": plan_ngsim,
@@ -229,14 +253,17 @@ PLANS: dict[str, Callable[[Path], PooledSplit]] = {
 }
 
 
-def plan_dataset(name: str, root: Path, *, quick: bool = False) -> PooledSplit:
+def plan_dataset(name: str, root: Path, *, quick: bool = False, train_stride: int | None = None) -> PooledSplit:
     """The checked three-way split of one dataset (``quick``: the first windows of each part).
+
+    ``train_stride``: steps (10 Hz) between the starts of training windows; None: the dataset's own stride (0.5 s,
+    INTERACTION 1 s). Validation and evaluation windows keep the dataset's own stride either way.
 
     Raises:
         ValueError: If an evaluation or validation window shares a recording (split by scene) or a step (by time)
             with a training window, or evaluation with validation.
     """
-    split = PLANS[name](root)
+    split = PLANS[name](root, train_stride)
     by = "time" if name in ("interaction", "av2") else "scene"
     real.check_disjoint(split.train, split.eval, by)
     real.check_disjoint(split.train, split.val, "time")
@@ -245,6 +272,20 @@ def plan_dataset(name: str, root: Path, *, quick: bool = False) -> PooledSplit:
         n = real.QUICK_WINDOWS
         split.train, split.val, split.eval = split.train[:n], split.val[:n], split.eval[:n]
     return split
+
+
+def _train_stride_steps(seconds: float | None) -> int | None:
+    """``--train-stride`` in 10 Hz steps (every pooled dataset is 10 Hz).
+
+    Raises:
+        SystemExit: For a stride that is not a positive multiple of 0.1 s.
+    """
+    if seconds is None:
+        return None
+    steps = round(seconds * 10)
+    if steps < 1 or abs(steps - seconds * 10) > 1e-6:
+        raise SystemExit(f"error: --train-stride must be a positive multiple of 0.1 s, got {seconds:g}")
+    return steps
 
 
 def choose_run(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -326,7 +367,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     pooled: dict[str, list[real.Window]] = {"train": [], "val": []}
     for name in names:
         try:
-            split = plan_dataset(name, root, quick=args.quick)
+            split = plan_dataset(name, root, quick=args.quick, train_stride=_train_stride_steps(args.train_stride))
         except Exception as error:  # noqa: BLE001 - one dataset failing must not lose the others
             described[name] = {"error": f"{type(error).__name__}: {error}"}
             print(f"[{name}] FAILED: {described[name]['error']}", flush=True)
@@ -382,6 +423,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "seeds": list(args.seeds),
         "variants": list(args.variants),
         "init_from": str(args.init_from),
+        "train_stride_seconds": args.train_stride,
         "data": str(root),
         "datasets": described,
         "pooled": {"train": train_info, "val": val_info, "train_dir": str(train_dir), "val_dir": str(val_dir)},
@@ -499,6 +541,13 @@ def make_parser() -> argparse.ArgumentParser:
         ship_to="export there instead of fim_predictor/assets/fim_real.pt",
     )
     p.add_argument("--datasets", nargs="+", default=[",".join(DATASETS)], help="comma-separated (default: all)")
+    p.add_argument(
+        "--train-stride",
+        type=float,
+        metavar="SECONDS",
+        help="seconds between training windows, a multiple of 0.1 (default: each dataset's own, 0.5 s and "
+        "INTERACTION's 1 s); validation and evaluation windows keep their own",
+    )
     return p
 
 

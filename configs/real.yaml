@@ -49,6 +49,17 @@
 # 1.450), the real file is fine-tuned again once a better highway file ships (train.init_from: highway).
 # Result (02:17 UTC): validation 1.506 / 1.413 / 1.404, lower on every seed; the evaluation windows (read for the
 # report) do not follow (pooled 1.435 +- 0.020 at T = 1 against 1.425 +- 0.007). benchmarks/RESULTS.md, real data.
+#
+# Training windows every 0.2 s (benchmarks/real_pooled.py --train-stride 0.2; added 2026-12-25 07:10 UTC, written here
+# before any score of it was read): every dataset's training part is cut into windows 0.2 s apart instead of its own
+# stride (0.5 s; INTERACTION 1 s), so each recorded second gives the same number of windows in every dataset and the
+# 625 training samples become about 2,700 (Waymo ~125, INTERACTION ~2,400, NGSIM ~140, AV2 ~70). Validation and
+# evaluation windows are the same ones as before (checked: the same window keys). Rule: this replaces the fourth
+# recipe (best pooled validation 1.450) only if one of its fine-tuned runs validates lower than 1.450 on the same
+# split; then choose_run picks among its runs, and the pick is calibrated and shipped as before. Otherwise the
+# stride stays the datasets' own and fim_real.pt stays. Command:
+#   .venv/bin/python benchmarks/real_pooled.py --variants finetune --train-stride 0.2 --out runs/bench_real_stride02 \
+#       --ship --ship-to runs/bench_real_stride02/fim_real.pt
 out: runs/real
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead

@@ -38,6 +38,25 @@ def test_every_dataset_has_its_own_history_and_parts_apart(splits) -> None:
     assert {w.recording for w in splits["ngsim"].eval} == {bench.real.NGSIM_EVAL}
 
 
+def test_a_training_stride_of_its_own_leaves_validation_and_evaluation_as_they_are(shared_data, splits) -> None:
+    for name in bench.DATASETS:
+        dense = bench.plan_dataset(name, shared_data, train_stride=2)
+        base = splits[name]
+        assert [w.key() for w in dense.val] == [w.key() for w in base.val], name
+        assert [w.key() for w in dense.eval] == [w.key() for w in base.eval], name
+        assert len(dense.train) > len(base.train), name
+        first = min(w.start for w in dense.train)
+        assert {(w.start - first) % 2 for w in dense.train} == {0}, name
+        last = {w.recording: w.stop for w in dense.train}
+        for w in dense.val + dense.eval:  # the parts stay apart in time
+            assert w.recording not in last or w.start >= last[w.recording], name
+        assert dense.description.endswith("training windows every 0.2 s"), name
+    assert bench._train_stride_steps(None) is None and bench._train_stride_steps(0.2) == 2
+    for bad in (0.0, 0.25, -1.0):
+        with pytest.raises(SystemExit, match="multiple of 0.1 s"):
+            bench._train_stride_steps(bad)
+
+
 def test_a_short_history_is_padded_to_the_model_s(splits) -> None:
     config = bench.real.config_samples(bench.CONFIG)
     assert config.history_steps == 20
