@@ -50,7 +50,7 @@
 # Result (02:17 UTC): validation 1.506 / 1.413 / 1.404, lower on every seed; the evaluation windows (read for the
 # report) do not follow (pooled 1.435 +- 0.020 at T = 1 against 1.425 +- 0.007). benchmarks/RESULTS.md, real data.
 #
-# Training windows every 0.2 s (benchmarks/real_pooled.py --train-stride 0.2; added 2026-12-25 07:10 UTC, written here
+# Training windows every 0.2 s (benchmarks/real_pooled.py --train-stride 0.2; added 2026-12-25 06:49 UTC, written here
 # before any score of it was read): every dataset's training part is cut into windows 0.2 s apart instead of its own
 # stride (0.5 s; INTERACTION 1 s), so each recorded second gives the same number of windows in every dataset and the
 # 625 training samples become about 2,700 (Waymo ~125, INTERACTION ~2,400, NGSIM ~140, AV2 ~70). Validation and
