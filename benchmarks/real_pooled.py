@@ -17,9 +17,11 @@ or by time (never by window of one track):
   step :data:`AV2_EVAL_FROM` train, those starting there evaluate (one scenario gives no third part; it has no
   validation windows).
 
-A window shorter than the model's 2 s is padded at its start (``fim_env.sample.build_sample``). The pooled
-training and validation shards hold every dataset's training / validation windows; each dataset's evaluation
-windows are scored alone and all together (``pooled``).
+The strides above are those of the validation and evaluation windows; training windows are cut every
+:data:`TRAIN_STRIDE` (0.2 s) in every dataset, so each recorded second trains alike (``--train-stride own``: each
+dataset's own stride, the recipes before the fifth). A window shorter than the model's 2 s is padded at its start
+(``fim_env.sample.build_sample``). The pooled training and validation shards hold every dataset's training /
+validation windows; each dataset's evaluation windows are scored alone and all together (``pooled``).
 
 Rows, on the same evaluation samples and batches: **zero-shot** (the shipped highway-env file, untrained here),
 **from scratch** and **fine-tuned** from the highway-env file (``configs/real.yaml``: history truncation, a
@@ -83,6 +85,9 @@ AV2_EVAL_FROM = 60
 INTERACTION_PARTS = (0.60, 0.75)
 """INTERACTION: the shares of the recording (from its first frame, whole seconds) where validation and evaluation
 begin."""
+TRAIN_STRIDE = 0.2
+"""Seconds between training windows in every dataset (the fifth recipe, ``configs/real.yaml``); validation and
+evaluation windows keep each dataset's own stride (0.5 s; INTERACTION 1 s)."""
 VARIANTS = ("scratch", "finetune")
 ROWS = {
     "zeroshot": "FiM, zero-shot (highway-env file)",
@@ -274,17 +279,21 @@ def plan_dataset(name: str, root: Path, *, quick: bool = False, train_stride: in
     return split
 
 
-def _train_stride_steps(seconds: float | None) -> int | None:
-    """``--train-stride`` in 10 Hz steps (every pooled dataset is 10 Hz).
+def _train_stride_steps(text: str | None) -> int | None:
+    """``--train-stride`` in 10 Hz steps (every pooled dataset is 10 Hz); None for ``own`` (each dataset's stride).
 
     Raises:
-        SystemExit: For a stride that is not a positive multiple of 0.1 s.
+        SystemExit: For a stride that is not ``own`` or a positive multiple of 0.1 s.
     """
-    if seconds is None:
+    if text is None or text == "own":
         return None
-    steps = round(seconds * 10)
+    try:
+        seconds = float(text)
+    except ValueError:
+        seconds = math.nan
+    steps = round(seconds * 10) if math.isfinite(seconds) else 0
     if steps < 1 or abs(steps - seconds * 10) > 1e-6:
-        raise SystemExit(f"error: --train-stride must be a positive multiple of 0.1 s, got {seconds:g}")
+        raise SystemExit(f"error: --train-stride must be 'own' or a positive multiple of 0.1 s, got {text!r}")
     return steps
 
 
@@ -423,7 +432,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "seeds": list(args.seeds),
         "variants": list(args.variants),
         "init_from": str(args.init_from),
-        "train_stride_seconds": args.train_stride,
+        "train_stride": args.train_stride,
         "data": str(root),
         "datasets": described,
         "pooled": {"train": train_info, "val": val_info, "train_dir": str(train_dir), "val_dir": str(val_dir)},
@@ -543,10 +552,10 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--datasets", nargs="+", default=[",".join(DATASETS)], help="comma-separated (default: all)")
     p.add_argument(
         "--train-stride",
-        type=float,
-        metavar="SECONDS",
-        help="seconds between training windows, a multiple of 0.1 (default: each dataset's own, 0.5 s and "
-        "INTERACTION's 1 s); validation and evaluation windows keep their own",
+        default=str(TRAIN_STRIDE),
+        metavar="SECONDS|own",
+        help=f"seconds between training windows, a multiple of 0.1 (default {TRAIN_STRIDE:g}, the recipe's; 'own': "
+        "each dataset's own, 0.5 s and INTERACTION's 1 s); validation and evaluation windows keep their own",
     )
     return p
 

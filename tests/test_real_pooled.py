@@ -51,9 +51,10 @@ def test_a_training_stride_of_its_own_leaves_validation_and_evaluation_as_they_a
         for w in dense.val + dense.eval:  # the parts stay apart in time
             assert w.recording not in last or w.start >= last[w.recording], name
         assert dense.description.endswith("training windows every 0.2 s"), name
-    assert bench._train_stride_steps(None) is None and bench._train_stride_steps(0.2) == 2
-    for bad in (0.0, 0.25, -1.0):
-        with pytest.raises(SystemExit, match="multiple of 0.1 s"):
+    assert bench._train_stride_steps("own") is None and bench._train_stride_steps("0.2") == 2
+    assert bench.make_parser().parse_args([]).train_stride == "0.2"  # the recipe's
+    for bad in ("0", "0.25", "-1", "fast", "nan"):
+        with pytest.raises(SystemExit, match="'own' or a positive multiple of 0.1 s"):
             bench._train_stride_steps(bad)
 
 
