@@ -60,6 +60,8 @@
 # stride stays the datasets' own and fim_real.pt stays. Command:
 #   .venv/bin/python benchmarks/real_pooled.py --variants finetune --train-stride 0.2 --out runs/bench_real_stride02 \
 #       --ship --ship-to runs/bench_real_stride02/fim_real.pt
+# Result (07:24 UTC): the fine-tuned seeds validated at 1.433 / 1.440 / 1.358, so the stride stays (the script's
+# default since) and seed 2 shipped (T 0.216).
 out: runs/real
 model:
   preset: highway          # 32 x 20 cells of 4 m, agent in row 4: 110 m ahead
