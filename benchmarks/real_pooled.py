@@ -127,6 +127,11 @@ def _strides(train_stride: int | None, default: int) -> tuple[int, str]:
     return steps, ("" if steps == default else f"; training windows every {steps / 10:g} s")
 
 
+def _dense_train(windows: list[real.Window], boundary: int) -> list[real.Window]:
+    """The windows ending by ``boundary`` (the training part) of a cut at the training stride."""
+    return [w for w in windows if w.stop <= boundary]
+
+
 def plan_waymo(root: Path, train_stride: int | None = None) -> PooledSplit:
     from fim_env.scenes import iter_womd, load_scenarionet
 
@@ -157,11 +162,6 @@ def plan_waymo(root: Path, train_stride: int | None = None) -> PooledSplit:
                                    WAYMO_VAL_FROM)  # fmt: skip
     split.eval = real.read_counted(split, "waymo_open_motion", tfrecords)
     return split
-
-
-def _dense_train(windows: list[real.Window], boundary: int) -> list[real.Window]:
-    """The windows ending by ``boundary`` (the training part) of a cut at the training stride."""
-    return [w for w in windows if w.stop <= boundary]
 
 
 def plan_interaction(root: Path, train_stride: int | None = None) -> PooledSplit:
@@ -374,9 +374,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     described: dict[str, Any] = {}
     evals: dict[str, ShardDataset] = {}
     pooled: dict[str, list[real.Window]] = {"train": [], "val": []}
+    train_stride = _train_stride_steps(args.train_stride)
     for name in names:
         try:
-            split = plan_dataset(name, root, quick=args.quick, train_stride=_train_stride_steps(args.train_stride))
+            split = plan_dataset(name, root, quick=args.quick, train_stride=train_stride)
         except Exception as error:  # noqa: BLE001 - one dataset failing must not lose the others
             described[name] = {"error": f"{type(error).__name__}: {error}"}
             print(f"[{name}] FAILED: {described[name]['error']}", flush=True)
