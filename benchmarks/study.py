@@ -718,12 +718,14 @@ def run_next(
             taken = {j for _, j in running}
             candidates = []
             for j in next_jobs(plan, len(jobs(plan)), tables):
-                why = None if j in taken else unbuilt(plan, j)
-                if why and j not in told:
+                if j in taken:
+                    continue
+                why = unbuilt(plan, j)
+                if why is None:
+                    candidates.append(j)
+                elif j not in told:
                     print(f"study: leaving {j.name}: {why}", flush=True)
                     told.add(j)
-                if j not in taken and why is None:
-                    candidates.append(j)
             job = next((j for j in candidates if acquire(plan, j)), None)
             if job is None:
                 break
