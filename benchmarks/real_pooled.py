@@ -33,7 +33,7 @@ exported file as one more row.
 
 Usage::
 
-    .venv/bin/python benchmarks/real_pooled.py                       # build, train 6 runs, score (1 h or more of 1 core)
+    .venv/bin/python benchmarks/real_pooled.py                       # build, train 6 runs, score (1 h+ of 1 core)
     .venv/bin/python benchmarks/real_pooled.py --ship                # ... and ship the run chosen on validation
     .venv/bin/python benchmarks/real_pooled.py --quick               # smoke run: 2 windows per split, 2 steps
 
