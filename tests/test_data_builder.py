@@ -357,6 +357,34 @@ def test_one_pass_over_several_configs_equals_separate_builds(source, av2_inputs
         assert (shorter["demo_length"] < longer["demo_length"]).any()
 
 
+def test_passing_over_a_finished_build_never_marks_it_unfinished(tmp_path, monkeypatch):
+    """A training reading a corpus while ``study.py --build`` passes over it again must not see it incomplete."""
+    pytest.importorskip("highway_env")
+    from fim_predictor.data import builder
+
+    options = SourceOptions(source="highway", env_ids=("merge-v0",), episodes=2, episode_seconds=8.0, seed=5)
+    config = preset("highway")
+    build_dataset(options, config, tmp_path / "s", units_per_shard=1, progress=False)
+    before = (tmp_path / "s" / "index.json").read_text()
+    written: list[bool] = []
+    real = builder._write_index
+
+    def recording(*args, **kwargs):
+        index = real(*args, **kwargs)
+        written.append(index["complete"])
+        return index
+
+    monkeypatch.setattr(builder, "_write_index", recording)
+    again = build_dataset(options, config, tmp_path / "s", units_per_shard=1, progress=False)
+    assert again.built_now == 0 and written == [True]
+    assert (tmp_path / "s" / "index.json").read_text() == before
+    ShardDataset(tmp_path / "s")  # still reads as a finished build
+    (tmp_path / "s" / "shards" / "shard_00001.json").unlink()  # one shard lost: the pass rebuilds it
+    written.clear()
+    assert build_dataset(options, config, tmp_path / "s", units_per_shard=1, progress=False).built_now == 1
+    assert written == [False, False, True]
+
+
 def test_one_pass_build_resumes_an_output_that_lacks_shards_and_refuses_bad_targets(tmp_path):
     pytest.importorskip("highway_env")
     from fim_predictor.data.builder import build_datasets

@@ -204,7 +204,8 @@ def build_datasets(
         write_indexes(False)
         bar.update()
 
-    write_indexes(False)
+    if todo:  # a finished build passed over again stays readable: training may be reading it meanwhile
+        write_indexes(False)
     bar = tqdm(total=len(plans), initial=resumed, desc=f"build {options.source}", unit="shard", disable=not progress)
     if workers <= 1:
         for name, plan in todo:
