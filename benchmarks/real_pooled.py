@@ -44,6 +44,7 @@ are reused as in ``accuracy_real.py``. Not part of CI (``tests/test_real_pooled.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import time
@@ -127,6 +128,22 @@ def _strides(train_stride: int | None, default: int) -> tuple[int, str]:
     return steps, ("" if steps == default else f"; training windows every {steps / 10:g} s")
 
 
+def _both_strides(
+    split: PooledSplit, what: str, read: Callable[[int], list[real.Window]], own: int, train: int
+) -> tuple[list[real.Window], list[real.Window]]:
+    """``(windows at the dataset's own stride, windows at the training stride)`` of ``read(stride)``.
+
+    A recording that cannot be read is counted once in ``split``, not once a stride.
+    """
+    skipped = sum(split.skipped.values())
+    windows = real.read_counted(split, what, lambda: read(own))
+    if train == own:
+        return windows, windows
+    if sum(split.skipped.values()) > skipped:
+        return windows, []
+    return windows, real.read_counted(split, what, lambda: read(train))
+
+
 def _dense_train(windows: list[real.Window], boundary: int) -> list[real.Window]:
     """The windows ending by ``boundary`` (the training part) of a cut at the training stride."""
     return [w for w in windows if w.stop <= boundary]
@@ -144,9 +161,10 @@ def plan_waymo(root: Path, train_stride: int | None = None) -> PooledSplit:
         f"on those starting there; {real.WAYMO_EVAL} (TFRecord) evaluates; 1.1 s history, a window every 0.5 s" + words,
     )
 
-    def pickles(stride: int = real.WINDOW_STRIDE_10HZ) -> list[real.Window]:
-        scenes = [load_scenarionet(path) for path in sorted((root / "waymo_scenarionet").glob("*.pkl"))]
-        return [w for scene in scenes for w in _native(scene, str(scene.scenario_id), h, stride)]
+    scenes = functools.cache(lambda: [load_scenarionet(p) for p in sorted((root / "waymo_scenarionet").glob("*.pkl"))])
+
+    def pickles(stride: int) -> list[real.Window]:
+        return [w for scene in scenes() for w in _native(scene, str(scene.scenario_id), h, stride)]
 
     def tfrecords() -> list[real.Window]:
         return [
@@ -156,10 +174,10 @@ def plan_waymo(root: Path, train_stride: int | None = None) -> PooledSplit:
             for w in _native(scene, str(scene.scenario_id), h)
         ]
 
-    split.train, split.val = _by_time(split, real.read_counted(split, "waymo_scenarionet", pickles), WAYMO_VAL_FROM)
+    windows, training = _both_strides(split, "waymo_scenarionet", pickles, real.WINDOW_STRIDE_10HZ, dense)
+    split.train, split.val = _by_time(split, windows, WAYMO_VAL_FROM)
     if dense != real.WINDOW_STRIDE_10HZ:
-        split.train = _dense_train(real.read_counted(split, "waymo_scenarionet", lambda: pickles(dense)),
-                                   WAYMO_VAL_FROM)  # fmt: skip
+        split.train = _dense_train(training, WAYMO_VAL_FROM)
     split.eval = real.read_counted(split, "waymo_open_motion", tfrecords)
     return split
 
@@ -173,7 +191,7 @@ def plan_interaction(root: Path, train_stride: int | None = None) -> PooledSplit
     parts = []
     for path in sorted((root / "interaction" / "recorded_trackfiles").rglob("vehicle_tracks_*.csv")):
 
-        def read(p: Path = path, stride: int = real.INTERACTION_STRIDE) -> list[real.Window]:
+        def read(stride: int, p: Path = path) -> list[real.Window]:
             out = []
             for scene in load_interaction(p, history_steps=h, future_steps=FUTURE, stride=stride):
                 start = int(scene.metadata["first_frame"])
@@ -181,7 +199,7 @@ def plan_interaction(root: Path, train_stride: int | None = None) -> PooledSplit
                 out.append(real.Window(recording, start, start + scene.num_steps, scene, scene.target_indices))
             return out
 
-        windows = real.read_counted(split, str(path), read)
+        windows, training = _both_strides(split, str(path), read, real.INTERACTION_STRIDE, dense)
         if not windows:
             continue
         first, last = min(w.start for w in windows), max(w.stop for w in windows)
@@ -190,7 +208,7 @@ def plan_interaction(root: Path, train_stride: int | None = None) -> PooledSplit
         train, rest = _by_time(split, windows, val_at)
         val, evaluate = _by_time(split, rest, eval_at)
         if dense != real.INTERACTION_STRIDE:
-            train = _dense_train(real.read_counted(split, str(path), lambda p=path: read(p, dense)), val_at)
+            train = _dense_train(training, val_at)
         split.train += train
         split.val += val
         split.eval += evaluate
@@ -215,13 +233,17 @@ def plan_ngsim(root: Path, train_stride: int | None = None) -> PooledSplit:
     )
     folder = root / "commonroad_ngsim"
 
-    def read(name: str, stride: int = real.WINDOW_STRIDE_10HZ) -> list[real.Window]:
-        return real.read_counted(split, name, lambda: _native(load_commonroad(folder / f"{name}.xml"), name, h, stride))
+    load = functools.cache(lambda name: load_commonroad(folder / f"{name}.xml"))
 
-    split.train, split.val = _by_time(split, read(real.NGSIM_TRAIN), NGSIM_VAL_FROM)
-    if dense != real.WINDOW_STRIDE_10HZ:
-        split.train = _dense_train(read(real.NGSIM_TRAIN, dense), NGSIM_VAL_FROM)
-    split.eval = read(real.NGSIM_EVAL)
+    def read(name: str, stride: int = real.WINDOW_STRIDE_10HZ) -> list[real.Window]:
+        return _native(load(name), name, h, stride)
+
+    own = real.WINDOW_STRIDE_10HZ
+    windows, training = _both_strides(split, real.NGSIM_TRAIN, lambda s: read(real.NGSIM_TRAIN, s), own, dense)
+    split.train, split.val = _by_time(split, windows, NGSIM_VAL_FROM)
+    if dense != own:
+        split.train = _dense_train(training, NGSIM_VAL_FROM)
+    split.eval = real.read_counted(split, real.NGSIM_EVAL, lambda: read(real.NGSIM_EVAL))
     return split
 
 
@@ -237,16 +259,16 @@ def plan_av2(root: Path, train_stride: int | None = None) -> PooledSplit:
         "model's 2 s of history, a window every 0.5 s; no validation windows" + words,
     )
 
-    def read(stride: int = real.WINDOW_STRIDE_10HZ) -> list[real.Window]:
-        out = []
-        for path in sorted((root / "argoverse2" / "forecasting_scenarios").rglob("scenario_*.parquet")):
-            scene = load_av2(path)  # each window sets its own current step
-            out.extend(_native(scene, str(scene.scenario_id), h, stride))
-        return out
+    paths = sorted((root / "argoverse2" / "forecasting_scenarios").rglob("scenario_*.parquet"))
+    scenes = functools.cache(lambda: [load_av2(path) for path in paths])  # each window sets its own current step
 
-    split.train, split.eval = _by_time(split, real.read_counted(split, "argoverse2", read), AV2_EVAL_FROM)
+    def read(stride: int) -> list[real.Window]:
+        return [w for scene in scenes() for w in _native(scene, str(scene.scenario_id), h, stride)]
+
+    windows, training = _both_strides(split, "argoverse2", read, real.WINDOW_STRIDE_10HZ, dense)
+    split.train, split.eval = _by_time(split, windows, AV2_EVAL_FROM)
     if dense != real.WINDOW_STRIDE_10HZ:
-        split.train = _dense_train(real.read_counted(split, "argoverse2", lambda: read(dense)), AV2_EVAL_FROM)
+        split.train = _dense_train(training, AV2_EVAL_FROM)
     return split
 
 

@@ -100,3 +100,19 @@ def test_quick_run_scores_and_ships(shared_data, tmp_path) -> None:
     ship = json.loads((tmp_path / "ship.json").read_text())
     assert ship["run"] == bench.choose_run(stored["runs"]) and target.is_file()
     assert load_checkpoint(target).config.decoder.score_temperature != 1.0  # calibrated before export
+
+
+def test_a_recording_that_cannot_be_read_counts_once_whatever_the_strides() -> None:
+    calls: list[int] = []
+
+    def broken(stride: int) -> list:
+        calls.append(stride)
+        raise OSError("truncated file")
+
+    split = bench.PooledSplit("x", 10, "")
+    assert bench._both_strides(split, "rec.csv", broken, 5, 2) == ([], [])
+    assert split.skipped == {"recording: OSError": 1} and calls == [5]  # not read again at the training stride
+    assert "rec.csv: truncated file" in split.examples[0]
+    read = {5: ["a"], 2: ["a", "b"]}
+    assert bench._both_strides(bench.PooledSplit("y", 10, ""), "r", read.__getitem__, 5, 2) == (["a"], ["a", "b"])
+    assert bench._both_strides(bench.PooledSplit("z", 10, ""), "r", read.__getitem__, 5, 5) == (["a"], ["a"])
