@@ -146,7 +146,7 @@ def _both_strides(
 
 def _dense_train(windows: list[real.Window], boundary: int) -> list[real.Window]:
     """The windows ending by ``boundary`` (the training part) of a cut at the training stride."""
-    return [w for w in windows if w.stop <= boundary]
+    return real.split_by_time(windows, boundary)[0]
 
 
 def plan_waymo(root: Path, train_stride: int | None = None) -> PooledSplit:
@@ -175,9 +175,8 @@ def plan_waymo(root: Path, train_stride: int | None = None) -> PooledSplit:
         ]
 
     windows, training = _both_strides(split, "waymo_scenarionet", pickles, real.WINDOW_STRIDE_10HZ, dense)
-    split.train, split.val = _by_time(split, windows, WAYMO_VAL_FROM)
-    if dense != real.WINDOW_STRIDE_10HZ:
-        split.train = _dense_train(training, WAYMO_VAL_FROM)
+    _, split.val = _by_time(split, windows, WAYMO_VAL_FROM)
+    split.train = _dense_train(training, WAYMO_VAL_FROM)
     split.eval = real.read_counted(split, "waymo_open_motion", tfrecords)
     return split
 
@@ -205,11 +204,9 @@ def plan_interaction(root: Path, train_stride: int | None = None) -> PooledSplit
         first, last = min(w.start for w in windows), max(w.stop for w in windows)
         rate = windows[0].scene.frame_rate
         val_at, eval_at = (first + round(round(f * (last - first) / rate) * rate) for f in INTERACTION_PARTS)
-        train, rest = _by_time(split, windows, val_at)
+        _, rest = _by_time(split, windows, val_at)
         val, evaluate = _by_time(split, rest, eval_at)
-        if dense != real.INTERACTION_STRIDE:
-            train = _dense_train(training, val_at)
-        split.train += train
+        split.train += _dense_train(training, val_at)
         split.val += val
         split.eval += evaluate
         parts.append(
@@ -240,9 +237,8 @@ def plan_ngsim(root: Path, train_stride: int | None = None) -> PooledSplit:
 
     own = real.WINDOW_STRIDE_10HZ
     windows, training = _both_strides(split, real.NGSIM_TRAIN, lambda s: read(real.NGSIM_TRAIN, s), own, dense)
-    split.train, split.val = _by_time(split, windows, NGSIM_VAL_FROM)
-    if dense != own:
-        split.train = _dense_train(training, NGSIM_VAL_FROM)
+    _, split.val = _by_time(split, windows, NGSIM_VAL_FROM)
+    split.train = _dense_train(training, NGSIM_VAL_FROM)
     split.eval = real.read_counted(split, real.NGSIM_EVAL, lambda: read(real.NGSIM_EVAL))
     return split
 
@@ -266,9 +262,8 @@ def plan_av2(root: Path, train_stride: int | None = None) -> PooledSplit:
         return [w for scene in scenes() for w in _native(scene, str(scene.scenario_id), h, stride)]
 
     windows, training = _both_strides(split, "argoverse2", read, real.WINDOW_STRIDE_10HZ, dense)
-    split.train, split.eval = _by_time(split, windows, AV2_EVAL_FROM)
-    if dense != real.WINDOW_STRIDE_10HZ:
-        split.train = _dense_train(training, AV2_EVAL_FROM)
+    _, split.eval = _by_time(split, windows, AV2_EVAL_FROM)
+    split.train = _dense_train(training, AV2_EVAL_FROM)
     return split
 
 
