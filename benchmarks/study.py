@@ -13,6 +13,7 @@ there). A run is one ``(corpus, variant, seed)``: the full model's runs are shar
     .venv/bin/python benchmarks/study.py --status                # what has landed, what runs, what is missing
     .venv/bin/python benchmarks/study.py --tables                # the tables in RESULTS.md from what has landed
     .venv/bin/python benchmarks/study.py --backfill-curves       # validation curves into ledger files without them
+    .venv/bin/python benchmarks/study.py --groups --table table4 # one table per scenario group (stdout), to read why
 
 ``--next`` takes the plan's runs in order (table by table, seed-major inside a table, so a table fills at 1, 2 and
 then 3 seeds), first any run that was started and not finished (its ``last.pt`` is resumed), and skips the runs
@@ -620,6 +621,38 @@ def tables_markdown(
     return "\n".join(lines) + "\n"
 
 
+def groups_markdown(plan: Plan, records: dict[Job, dict[str, Any]], table: StudyTable, metric: str) -> str:
+    """``metric`` of every row of ``table`` in every scenario group its records were scored on (no test split is read).
+
+    One line a group (``all`` first, then the groups in the order the records hold them), one column a row: mean ±
+    sample std over the row's landed seeds, their count in brackets where fewer than the plan's; ``-`` where none
+    has the group. The test samples of the group are the last column (from the first record that has it).
+    """
+    rows = [(label, variant, _row_records(plan, records, table.corpus, variant)) for label, variant in table.rows]
+    groups: dict[str, int] = {}
+    for _, _, recs in rows:
+        for r in recs:
+            for group, metrics in r["test"].items():
+                groups.setdefault(group, int(metrics.get("count", 0)))
+    lines = [
+        f"{table.title} (corpus `{table.corpus}`), test {metric} by scenario group:",
+        "",
+        "| group | " + " | ".join(f"{label} (`{variant}`)" for label, variant, _ in rows) + " | samples |",
+        "|---|" + "---:|" * (len(rows) + 1),
+    ]
+    for group, count in groups.items():
+        values = []
+        for _, _, recs in rows:
+            mean, std, n = cell([r for r in recs if group in r["test"]], metric, group)
+            if n == 0:
+                values.append("-")
+                continue
+            text = f"{mean:.3f} ± {std:.3f}" if n > 1 else f"{mean:.3f}"
+            values.append(text if n == len(plan.seeds) else f"{text} ({n})")
+        lines.append(f"| {group} | " + " | ".join(values) + f" | {count:,} |")
+    return "\n".join(lines) + "\n"
+
+
 def curves_markdown(plan: Plan, records: dict[Job, dict[str, Any]]) -> list[str]:
     """Each row's validation curve (mean over its landed seeds at each validation), to read a claim against: a row
     still falling steeply at the end of the budget is limited by the budget, one flat for its last third is not."""
@@ -772,14 +805,18 @@ def make_parser() -> argparse.ArgumentParser:
     what.add_argument(
         "--backfill-curves", action="store_true", help="add validation curves to ledger files written without them"
     )
+    what.add_argument(
+        "--groups", action="store_true", help="print each table by scenario group (with --table: those tables)"
+    )
     what.add_argument("--one", nargs=3, metavar=("CORPUS", "VARIANT", "SEED"), help=argparse.SUPPRESS)
     p.add_argument("--plan", help="a plan YAML of one's own (see load_plan); default: the paper's, PLAN")
     p.add_argument(
         "--table", action="append", default=[], metavar="KEY",
-        help="--next / --status: only this table's runs (repeatable; e.g. table7)",
+        help="--next / --status / --groups: only this table's runs (repeatable; e.g. table7)",
     )  # fmt: skip
     p.add_argument("--count", type=int, default=1, help="--next: how many runs (0: until the plan is complete)")
     p.add_argument("--parallel", type=int, default=1, help="--next: runs at once (one core each)")
+    p.add_argument("--metric", default=METRICS[0], choices=METRICS, help="--groups: the figure (default %(default)s)")
     p.add_argument("--no-commit", action="store_true", help="--next: leave the ledger files uncommitted")
     p.add_argument("--workers", type=int, default=2, help="--build: builder processes")
     p.add_argument("--test-limit", type=int, help=argparse.SUPPRESS)  # smoke runs: score this many test samples
@@ -825,6 +862,10 @@ def main(argv: list[str] | None = None) -> int:
         for state, items in status(plan).items():
             items = [j for j in items if j in wanted]
             print(f"{state} ({len(items)}): " + (", ".join(j.name for j in items) or "-"))
+    elif args.groups:
+        records = landed(plan)
+        chosen = [t for t in plan.tables if not args.table or t.key in args.table]
+        print("\n".join(groups_markdown(plan, records, t, args.metric) for t in chosen), end="")
     else:
         print(write_tables(plan), end="")
     return 0

@@ -290,3 +290,25 @@ def test_a_table_read_on_two_builds_of_its_test_split_says_so(tmp_path: Path) ->
         "full s0; 9 samples (digest abababababab): full s1." in text
     )
     assert text.count("builds of this test split") == 2  # t4 and t7, the tables with the full model's runs
+
+
+def test_groups_show_every_row_in_every_scenario_group(tmp_path: Path, capsys) -> None:
+    plan = study.load_plan(tiny_plan(tmp_path, seeds=(0, 1)))
+    job = study.Job
+    for seed, (vanilla, turn) in enumerate([(2.0, 3.0), (2.2, 3.4)]):
+        rec = record(job("tiny", "vanilla", seed), vanilla)
+        rec["test"]["turn"] = {"brier-minFDE_6": turn, "brier_6": 0.7, "count": 4}
+        path = study.result_path(plan, job("tiny", "vanilla", seed))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(rec))
+    land(plan, job("tiny", "full", 0), 1.0)  # scored without the group, one seed
+    table = plan.tables[0]
+    text = study.groups_markdown(plan, study.landed(plan), table, "brier-minFDE_6")
+    assert "| group | Vanilla (`vanilla`) | QIRL (`full`) | samples |" in text
+    assert "| all | 2.100 ± 0.141 | 1.000 (1) | 10 |" in text
+    assert "| turn | 3.200 ± 0.283 | - | 4 |" in text
+    assert "| turn | 0.700 ± 0.000 | - | 4 |" in study.groups_markdown(plan, study.landed(plan), table, "brier_6")
+    assert study.main(["--plan", str(plan.source), "--groups", "--table", "t7"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("Direction (corpus `tiny`)") and "Reasoning" not in out
+    assert "| all | - | 1.000 (1) | 10 |" in out
