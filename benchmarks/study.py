@@ -544,12 +544,15 @@ def check_claim(plan: Plan, claim: Claim, records: dict[Job, dict[str, Any]]) ->
     return ("held" if all(v == "held" for v in verdicts) else "within the seed spread"), numbers
 
 
-def _fmt(stats: tuple[float, float, int], seeds: int) -> str:
+def _fmt(stats: tuple[float, float, int], seeds: int, *, short: bool = False) -> str:
+    """A cell: mean ± std, the seed count where fewer than ``seeds``; ``short``: ``-`` and ``(n)`` (group tables)."""
     mean, std, n = stats
     if n == 0:
-        return "missing"
+        return "-" if short else "missing"
     text = f"{mean:.3f} ± {std:.3f}" if n > 1 else f"{mean:.3f}"
-    return text if n == seeds else f"{text} ({n} of {seeds} seeds)"
+    if n == seeds:
+        return text
+    return f"{text} ({n})" if short else f"{text} ({n} of {seeds} seeds)"
 
 
 def scored_builds(records: Sequence[dict[str, Any]]) -> dict[tuple[int, str | None], list[dict[str, Any]]]:
@@ -641,14 +644,10 @@ def groups_markdown(plan: Plan, records: dict[Job, dict[str, Any]], table: Study
         "|---|" + "---:|" * (len(rows) + 1),
     ]
     for group, count in groups.items():
-        values = []
-        for _, _, recs in rows:
-            mean, std, n = cell([r for r in recs if group in r["test"]], metric, group)
-            if n == 0:
-                values.append("-")
-                continue
-            text = f"{mean:.3f} ± {std:.3f}" if n > 1 else f"{mean:.3f}"
-            values.append(text if n == len(plan.seeds) else f"{text} ({n})")
+        values = [
+            _fmt(cell([r for r in recs if group in r["test"]], metric, group), len(plan.seeds), short=True)
+            for _, _, recs in rows
+        ]
         lines.append(f"| {group} | " + " | ".join(values) + f" | {count:,} |")
     return "\n".join(lines) + "\n"
 
